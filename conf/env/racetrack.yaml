@@ -1,0 +1,21 @@
+simulation_frequency: 15
+policy_frequency: 5
+route_length_m: 500.0
+checkpoint_every_m: 100.0
+route_lane: 0
+start_longitudinal_m: 5.0
+initial_speed_kmh: 22.0
+min_speed_kmh: 15.0
+target_speed_kmh: 25.0
+max_speed_kmh: 35.0
+max_lane_offset_m: 3.0
+max_heading_error_deg: 20.0
+speed_grace_steps: 10
+max_steps: 1500
+failure_penalty: -10.0
+other_vehicles: 3
+traffic_min_speed_kmh: 18.0
+traffic_max_speed_kmh: 30.0
+spawn_clearance_m: 25.0
+restart_from_checkpoint: true
+image: {width: 160, height: 80, pixels_per_m: 2.0, ego_column: 48}

@@ -1,0 +1,20 @@
+# @package _global_
+# Every stage for real, on tiny sizes: finishes in seconds to a minute. Tests compose this.
+experiment_name: smoke
+env:
+  max_steps: 200
+collect:
+  frames: 300
+  shard_size: 100
+vae:
+  epochs: 2
+  batch_size: 32
+  grid_images: 4
+ppo:
+  total_frames: 512
+  frames_per_batch: 256
+  minibatch_size: 64
+  ppo_epochs: 2
+  actor_hidden: [64, 64]
+  critic_hidden: [64, 64]
+  checkpoint_every_iterations: 1

@@ -1,0 +1,22 @@
+total_frames: 300000
+frames_per_batch: 2048
+num_workers: 2
+ppo_epochs: 4
+minibatch_size: 256
+lr: 0.0001
+gamma: 0.99
+lmbda: 0.95
+clip_epsilon: 0.2
+entropy_coef: 0.001
+critic_coef: 0.5
+max_grad_norm: 0.5
+sigma_start: 0.4
+sigma_decay: 0.05
+sigma_decay_every_episodes: 300
+sigma_min: 0.2
+actor_hidden: [500, 300, 100]
+critic_hidden: [500, 300, 100]
+latent_clip: 5.0
+nav_scale: [10.0, 1.0, 1.0, 3.0, 0.5]
+checkpoint_every_iterations: 5
+seed: 0

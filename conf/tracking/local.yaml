@@ -1,0 +1,1 @@
+{tracking_uri: 'sqlite:///mlflow.db', experiment: edgedrive}

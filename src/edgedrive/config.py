@@ -1,0 +1,341 @@
+"""Typed configuration: dataclasses that mirror the Hydra groups under ``conf/``.
+
+``params.yaml`` (what Hydra composes) is loaded into these classes; an unknown key, a wrong type or a
+value out of range raises :class:`ConfigError` naming the full key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or out of range."""
+
+
+@dataclass
+class ImageConfig:
+    """The ego-centred semantic camera."""
+
+    width: int
+    """Image width in pixels (the driving direction points right)."""
+    height: int
+    """Image height in pixels."""
+    pixels_per_m: float
+    """Scale of the top-down view."""
+    ego_column: int
+    """Column of the ego vehicle's centre; more columns ahead of it than behind."""
+
+
+@dataclass
+class EnvConfig:
+    """The driving task: highway-env racetrack road, the thesis's route, reward and terminations."""
+
+    simulation_frequency: int
+    """Physics steps per second."""
+    policy_frequency: int
+    """Actions per second; each env step runs simulation_frequency / policy_frequency physics steps."""
+    route_length_m: float
+    """The route: metres along the route lane from the start; reaching it ends the episode (success)."""
+    checkpoint_every_m: float
+    """A checkpoint every this many metres of route."""
+    route_lane: int
+    """Which of the track's lanes the route follows (0 = inner)."""
+    start_longitudinal_m: float
+    """Where the route starts on the first straight."""
+    initial_speed_kmh: float
+    """Ego speed at a (re)start."""
+    min_speed_kmh: float
+    """Lower edge of the speed band: slower terminates (after the grace period)."""
+    target_speed_kmh: float
+    """Speed above which the speed factor of the reward starts to fall."""
+    max_speed_kmh: float
+    """Upper edge of the speed band: faster terminates."""
+    max_lane_offset_m: float
+    """|distance from the route lane's centre| above this terminates; centring factor 0 there."""
+    max_heading_error_deg: float
+    """Heading error at which the heading factor of the reward reaches 0."""
+    speed_grace_steps: int
+    """Policy steps after a (re)start during which a speed outside the band does not terminate."""
+    max_steps: int
+    """Step limit of an episode (truncation)."""
+    failure_penalty: float
+    """Reward of a step that ends the episode by collision, leaving the lane or the speed band."""
+    other_vehicles: int
+    """Number of other (IDM) vehicles on the track."""
+    traffic_min_speed_kmh: float
+    """Other vehicles' initial and target speed is drawn uniformly between min and max."""
+    traffic_max_speed_kmh: float
+    """See traffic_min_speed_kmh."""
+    spawn_clearance_m: float
+    """Other vehicles are placed at least this far from the ego and from each other."""
+    restart_from_checkpoint: bool
+    """Training mode: after a failure the next episode starts at the last checkpoint reached."""
+    image: ImageConfig
+
+
+@dataclass
+class CollectConfig:
+    """Frames for the VAE, from an exploration controller."""
+
+    frames: int
+    """Frames to write."""
+    shard_size: int
+    """Frames per shard file."""
+    seed: int
+    """Seed of the environment and the controller."""
+    offset_amplitude_m: float
+    """The controller's target lateral offset wanders within ±this (off-centre views)."""
+    speed_low_kmh: float
+    """The controller's target speed wanders between speed_low_kmh and speed_high_kmh."""
+    speed_high_kmh: float
+    """See speed_low_kmh; the band edges are crossed on purpose (slow and fast views)."""
+    random_action_prob: float
+    """Probability per step of a uniformly random action instead of the controller's."""
+    steer_noise: float
+    """Std of Gaussian noise added to the controller's steering."""
+
+
+@dataclass
+class VaeConfig:
+    """The thesis's VAE on 80x160x3 frames."""
+
+    latent_dim: int
+    """Size of the latent (the mean is what the agent sees)."""
+    epochs: int
+    """Passes over the training split."""
+    batch_size: int
+    """Minibatch size."""
+    lr: float
+    """Adam learning rate."""
+    kl_weight: float
+    """Weight of the KL term against the summed per-pixel MSE."""
+    val_fraction: float
+    """Share of frames held out for validation."""
+    seed: int
+    """Seed of the split, initialisation and sampling."""
+    num_threads: int
+    """torch intra-op threads."""
+    grid_images: int
+    """Frames shown in the input-vs-reconstruction PNG."""
+
+
+@dataclass
+class PpoConfig:
+    """The thesis's PPO on TorchRL."""
+
+    total_frames: int
+    """Environment steps to train for."""
+    frames_per_batch: int
+    """Frames collected between updates (one iteration)."""
+    num_workers: int
+    """Collector worker processes (MultiSyncCollector); 1 runs a single in-process Collector."""
+    ppo_epochs: int
+    """Passes of the loss over each batch."""
+    minibatch_size: int
+    """Minibatch size within an epoch."""
+    lr: float
+    """Adam learning rate."""
+    gamma: float
+    """Discount."""
+    lmbda: float
+    """GAE lambda."""
+    clip_epsilon: float
+    """PPO clip range."""
+    entropy_coef: float
+    """Entropy bonus weight."""
+    critic_coef: float
+    """Value loss weight."""
+    max_grad_norm: float
+    """Gradient clipping."""
+    sigma_start: float
+    """Exploration std at the start."""
+    sigma_decay: float
+    """Std reduction per decay step."""
+    sigma_decay_every_episodes: int
+    """Episodes between decay steps."""
+    sigma_min: float
+    """Floor of the std."""
+    actor_hidden: list[int]
+    """Actor MLP widths (Tanh)."""
+    critic_hidden: list[int]
+    """Critic MLP widths (Tanh)."""
+    latent_clip: float
+    """The VAE latent is clipped to ±this before it reaches the MLPs (the thesis saw NaN otherwise)."""
+    nav_scale: list[float]
+    """Divisors normalising speed (m/s), throttle, steer, lane offset (m), heading error (rad)."""
+    checkpoint_every_iterations: int
+    """Iterations between resumable checkpoints."""
+    seed: int
+    """Seed of the networks and the environments."""
+
+
+@dataclass
+class TrackingConfig:
+    """MLflow. MLFLOW_TRACKING_URI in the environment overrides tracking_uri."""
+
+    tracking_uri: str
+    """Embedded default: a local SQLite store."""
+    experiment: str
+    """MLflow experiment name."""
+
+
+@dataclass
+class PathsConfig:
+    """Where the stages read and write (dvc.yaml uses the same keys)."""
+
+    frames: str
+    vae: str
+    policy: str
+    ppo_checkpoint: str
+    metrics: str
+    plots: str
+    reports: str
+
+
+@dataclass
+class Config:
+    """The whole composed configuration (params.yaml)."""
+
+    env: EnvConfig
+    collect: CollectConfig
+    vae: VaeConfig
+    ppo: PpoConfig
+    tracking: TrackingConfig
+    paths: PathsConfig
+    experiment_name: str
+    """Which preset composed this config."""
+
+
+def _positive(cfg: Config) -> dict[str, float]:
+    return {
+        "env.simulation_frequency": cfg.env.simulation_frequency,
+        "env.policy_frequency": cfg.env.policy_frequency,
+        "env.route_length_m": cfg.env.route_length_m,
+        "env.checkpoint_every_m": cfg.env.checkpoint_every_m,
+        "env.max_lane_offset_m": cfg.env.max_lane_offset_m,
+        "env.max_heading_error_deg": cfg.env.max_heading_error_deg,
+        "env.max_steps": cfg.env.max_steps,
+        "env.image.width": cfg.env.image.width,
+        "env.image.height": cfg.env.image.height,
+        "env.image.pixels_per_m": cfg.env.image.pixels_per_m,
+        "collect.frames": cfg.collect.frames,
+        "collect.shard_size": cfg.collect.shard_size,
+        "vae.latent_dim": cfg.vae.latent_dim,
+        "vae.epochs": cfg.vae.epochs,
+        "vae.batch_size": cfg.vae.batch_size,
+        "vae.lr": cfg.vae.lr,
+        "vae.num_threads": cfg.vae.num_threads,
+        "ppo.total_frames": cfg.ppo.total_frames,
+        "ppo.frames_per_batch": cfg.ppo.frames_per_batch,
+        "ppo.num_workers": cfg.ppo.num_workers,
+        "ppo.ppo_epochs": cfg.ppo.ppo_epochs,
+        "ppo.minibatch_size": cfg.ppo.minibatch_size,
+        "ppo.lr": cfg.ppo.lr,
+        "ppo.clip_epsilon": cfg.ppo.clip_epsilon,
+        "ppo.sigma_start": cfg.ppo.sigma_start,
+        "ppo.sigma_min": cfg.ppo.sigma_min,
+        "ppo.sigma_decay_every_episodes": cfg.ppo.sigma_decay_every_episodes,
+        "ppo.latent_clip": cfg.ppo.latent_clip,
+        "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
+    }
+
+
+def validate(cfg: Config) -> Config:
+    """Check ranges and relations the types cannot express; raise ConfigError naming the key."""
+    for key, value in _positive(cfg).items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ConfigError(f"{key} must be a finite number > 0, got {value!r}")
+    e = cfg.env
+    if e.simulation_frequency % e.policy_frequency:
+        raise ConfigError(
+            f"env.simulation_frequency ({e.simulation_frequency}) must be a multiple of "
+            f"env.policy_frequency ({e.policy_frequency})"
+        )
+    if not 0 < e.min_speed_kmh < e.target_speed_kmh < e.max_speed_kmh:
+        raise ConfigError(
+            "env.min_speed_kmh < env.target_speed_kmh < env.max_speed_kmh must hold, got "
+            f"{e.min_speed_kmh}, {e.target_speed_kmh}, {e.max_speed_kmh}"
+        )
+    if not e.min_speed_kmh <= e.initial_speed_kmh <= e.max_speed_kmh:
+        raise ConfigError(f"env.initial_speed_kmh must lie in the speed band, got {e.initial_speed_kmh}")
+    if e.other_vehicles < 0:
+        raise ConfigError(f"env.other_vehicles must be >= 0, got {e.other_vehicles}")
+    if not 0 < e.traffic_min_speed_kmh <= e.traffic_max_speed_kmh:
+        raise ConfigError("env.traffic_min_speed_kmh must be > 0 and <= env.traffic_max_speed_kmh")
+    if not 0 <= e.image.ego_column < e.image.width:
+        raise ConfigError(f"env.image.ego_column must lie in [0, env.image.width), got {e.image.ego_column}")
+    if not 0 <= cfg.collect.random_action_prob <= 1:
+        raise ConfigError(f"collect.random_action_prob must lie in [0, 1], got {cfg.collect.random_action_prob}")
+    if not 0 < cfg.vae.val_fraction < 1:
+        raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {cfg.vae.val_fraction}")
+    if cfg.vae.kl_weight < 0:
+        raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
+    p = cfg.ppo
+    if not 0 < p.gamma <= 1:
+        raise ConfigError(f"ppo.gamma must lie in (0, 1], got {p.gamma}")
+    if not 0 <= p.lmbda <= 1:
+        raise ConfigError(f"ppo.lmbda must lie in [0, 1], got {p.lmbda}")
+    if p.sigma_min > p.sigma_start:
+        raise ConfigError(f"ppo.sigma_min ({p.sigma_min}) must be <= ppo.sigma_start ({p.sigma_start})")
+    if p.sigma_decay < 0:
+        raise ConfigError(f"ppo.sigma_decay must be >= 0, got {p.sigma_decay}")
+    if p.frames_per_batch % p.num_workers:
+        raise ConfigError(
+            f"ppo.frames_per_batch ({p.frames_per_batch}) must be a multiple of ppo.num_workers ({p.num_workers})"
+        )
+    if p.frames_per_batch % p.minibatch_size:
+        raise ConfigError(
+            f"ppo.frames_per_batch ({p.frames_per_batch}) must be a multiple of ppo.minibatch_size "
+            f"({p.minibatch_size})"
+        )
+    if len(p.nav_scale) != 5 or any(s <= 0 for s in p.nav_scale):
+        raise ConfigError(f"ppo.nav_scale must be 5 positive numbers, got {p.nav_scale}")
+    if not p.actor_hidden or not p.critic_hidden or min(p.actor_hidden + p.critic_hidden) <= 0:
+        raise ConfigError("ppo.actor_hidden and ppo.critic_hidden must be non-empty lists of positive widths")
+    return cfg
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Build a validated Config from a plain mapping (unknown keys and wrong types are errors)."""
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(data))
+        cfg = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as exc:  # names the full key, e.g. "full_key: ppo.lr"
+        raise ConfigError(f"invalid configuration: {exc}") from None
+    assert isinstance(cfg, Config)
+    return validate(cfg)
+
+
+def load(path: str | Path = "params.yaml") -> Config:
+    """Read and validate params.yaml (or any composed config file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    with path.open() as fh:
+        data = yaml.safe_load(fh) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return from_dict(data)
+
+
+def flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """Flat ``a.b.c -> value`` view of a config, for MLflow params."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    out: dict[str, Any]
+    for key, value in obj.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out

@@ -1,0 +1,103 @@
+"""highway-env's racetrack (``racetrack-v1``: the two-lane circuit with connected-lane neighbours), with
+the ego car and the traffic placed where the route says, and a physics-only step.
+
+``racetrack-v1`` is kept over highway and lane-keeping scenarios because it is the one with what the
+thesis's town route has: straights and curves of several radii (15 m to 25 m), other vehicles on the
+same lanes, lane markings, and a closed loop long enough (about 380 m) that a 500 m route covers every
+curve at least once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.envs.racetrack_env import ConnectedLaneRacetrackEnv
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+
+from edgedrive.config import EnvConfig
+from edgedrive.sim.route import Route
+
+KMH_PER_MS = 3.6
+SPAWN_TRIES = 100
+
+
+def highway_config(cfg: EnvConfig) -> dict:
+    """The highway-env config: throttle + steer in [-1, 1], no traffic of its own (we place it)."""
+    return {
+        # config= is a shallow update: the action sub-dict must be complete.
+        "action": {
+            "type": "ContinuousAction",
+            "longitudinal": True,
+            "lateral": True,
+            "clip": True,
+        },
+        # Computed only at reset (our step skips highway-env's observation, which costs 70 % of a step).
+        "observation": {"type": "Kinematics"},
+        "simulation_frequency": cfg.simulation_frequency,
+        "policy_frequency": cfg.policy_frequency,
+        "other_vehicles": 0,
+        "controlled_vehicles": 1,
+        "duration": 10**9,  # episode limits are ours
+        "offscreen_rendering": True,
+    }
+
+
+class RacetrackSim(ConnectedLaneRacetrackEnv):
+    """The racetrack road and its vehicles; ``DriveEnv`` owns observation, reward and terminations."""
+
+    def __init__(self, cfg: EnvConfig) -> None:
+        self.env_cfg = cfg
+        self.route: Route | None = None
+        self.spawn_loop_m = cfg.start_longitudinal_m
+        self._network: RoadNetwork | None = None
+        super().__init__(config=highway_config(cfg))
+
+    def _make_road(self) -> None:
+        if self._network is None:
+            super()._make_road()
+            self._network = self.road.network
+        else:  # the geometry never changes: reuse it
+            self.road = Road(
+                network=self._network,
+                np_random=self.np_random,
+                record_history=False,
+                neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+            )
+
+    def _make_vehicles(self) -> None:
+        cfg = self.env_cfg
+        if self.route is None:
+            self.route = Route(self.road.network, lane_id=cfg.route_lane)
+        rng = self.np_random
+        lane_index, s = self.route.locate(self.spawn_loop_m)
+        lane = self.road.network.get_lane(lane_index)
+        ego = self.action_type.vehicle_class(
+            self.road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=cfg.initial_speed_kmh / KMH_PER_MS
+        )
+        self.controlled_vehicles = [ego]
+        self.road.vehicles.append(ego)
+        lanes_per_edge = len(self.road.network.graph["a"]["b"])
+        for _ in range(cfg.other_vehicles):
+            for _try in range(SPAWN_TRIES):
+                loop_m = rng.uniform(0.0, self.route.length)
+                (a, b, _), s_route = self.route.locate(loop_m)
+                index = (a, b, int(rng.integers(lanes_per_edge)))
+                other_lane = self.road.network.get_lane(index)
+                s_other = min(s_route, other_lane.length - 0.1)
+                position = other_lane.position(s_other, 0.0)
+                if all(np.linalg.norm(position - v.position) >= cfg.spawn_clearance_m for v in self.road.vehicles):
+                    break
+            else:
+                raise RuntimeError(
+                    f"could not place {cfg.other_vehicles} vehicles {cfg.spawn_clearance_m} m apart on the track: "
+                    "lower env.other_vehicles or env.spawn_clearance_m"
+                )
+            speed = rng.uniform(cfg.traffic_min_speed_kmh, cfg.traffic_max_speed_kmh) / KMH_PER_MS
+            vehicle = IDMVehicle.make_on_lane(self.road, index, longitudinal=s_other, speed=speed)
+            vehicle.target_speed = speed
+            self.road.vehicles.append(vehicle)
+
+    def advance(self, action: np.ndarray) -> None:
+        """One policy step of physics (simulation_frequency / policy_frequency sub-steps), nothing else."""
+        self.time += 1 / self.config["policy_frequency"]
+        self._simulate(action)

@@ -1,0 +1,381 @@
+"""The thesis's VAE on 80x160x3 semantic frames and the ``train_vae`` stage that trains it.
+
+The encoder takes raw pixels (B, H, W, 3) in 0..255 and does its own preprocessing (float, /255, NCHW),
+so the exported ONNX graph needs none. No BatchNorm: plain conv + ReLU keeps export and int8 simple.
+The deterministic path (the mean, :class:`MeanEncoder`) is what the agent and the export use; sampling
+belongs to training only.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import logging
+import pickle
+import time
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from edgedrive import atomic
+from edgedrive.config import Config
+from edgedrive.stage import StageError
+
+log = logging.getLogger(__name__)
+
+FORMAT = "edgedrive.vae/1"
+CHANNELS = (32, 64, 128, 256)
+"""Conv widths of the thesis's encoder (the decoder mirrors them)."""
+KERNELS = (4, 3, 4, 3)
+STRIDE = 2
+HIDDEN = 1024
+"""Width of the encoder's fully connected layer before the mean and log-variance heads."""
+
+
+def conv_sizes(height: int, width: int) -> list[tuple[int, int]]:
+    """Spatial size before and after each encoder conv (no padding), from (height, width) down."""
+    sizes = [(height, width)]
+    for k in KERNELS:
+        h, w = sizes[-1]
+        nxt = ((h - k) // STRIDE + 1, (w - k) // STRIDE + 1)
+        if min(nxt) < 1:
+            raise ValueError(f"image {height}x{width} is too small for the VAE's {len(KERNELS)} convolutions")
+        sizes.append(nxt)
+    return sizes
+
+
+def frames_to_unit(x: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, 3) pixels 0..255 → (B, 3, H, W) float in [0, 1]; the reconstruction target's layout."""
+    return (x.to(torch.float32) / 255.0).permute(0, 3, 1, 2)
+
+
+class Encoder(nn.Module):
+    """Raw frames (B, H, W, 3), 0..255 → (mu, logvar), each (B, latent_dim)."""
+
+    def __init__(
+        self,
+        latent_dim: int = 95,
+        height: int = 80,
+        width: int = 160,
+        channels: Sequence[int] = CHANNELS,
+        hidden: int = HIDDEN,
+    ) -> None:
+        super().__init__()
+        if len(channels) != len(KERNELS):
+            raise ValueError(f"channels must have {len(KERNELS)} widths, got {list(channels)}")
+        self.latent_dim, self.height, self.width = latent_dim, height, width
+        h, w = conv_sizes(height, width)[-1]
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c_out, k in zip(channels, KERNELS):
+            layers += [nn.Conv2d(c_in, c_out, k, stride=STRIDE), nn.ReLU()]
+            c_in = c_out
+        self.conv = nn.Sequential(*layers, nn.Flatten())
+        self.fc = nn.Sequential(nn.Linear(c_in * h * w, hidden), nn.ReLU())
+        self.mu = nn.Linear(hidden, latent_dim)
+        self.logvar = nn.Linear(hidden, latent_dim)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.fc(self.conv(frames_to_unit(x)))
+        return self.mu(h), self.logvar(h)
+
+
+class MeanEncoder(nn.Module):
+    """The deterministic encoder: frames → mu only (what the agent sees and what is exported)."""
+
+    def __init__(self, encoder: Encoder) -> None:
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.encoder(x)[0]
+
+
+class Decoder(nn.Module):
+    """Latent (B, latent_dim) → reconstruction (B, 3, H, W) in [0, 1], mirroring the encoder's convs."""
+
+    def __init__(
+        self, latent_dim: int = 95, height: int = 80, width: int = 160, channels: Sequence[int] = CHANNELS
+    ) -> None:
+        super().__init__()
+        if len(channels) != len(KERNELS):
+            raise ValueError(f"channels must have {len(KERNELS)} widths, got {list(channels)}")
+        sizes = conv_sizes(height, width)
+        self.base = (channels[-1], *sizes[-1])
+        self.fc = nn.Sequential(nn.Linear(latent_dim, int(np.prod(self.base))), nn.ReLU())
+        widths = [3, *channels]
+        layers: list[nn.Module] = []
+        for i in reversed(range(len(KERNELS))):
+            k = KERNELS[i]
+            # output_padding restores the rows/columns the strided conv dropped, so shapes match exactly
+            pad = tuple((n - k) % STRIDE for n in sizes[i])
+            layers.append(nn.ConvTranspose2d(widths[i + 1], widths[i], k, stride=STRIDE, output_padding=pad))
+            layers.append(nn.ReLU() if i > 0 else nn.Sigmoid())
+        self.deconv = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.deconv(self.fc(z).view(-1, *self.base))
+
+
+class VAE(nn.Module):
+    """Encoder + decoder; ``forward(x) -> (recon, mu, logvar)``, sampling z only in training mode."""
+
+    def __init__(
+        self,
+        latent_dim: int = 95,
+        height: int = 80,
+        width: int = 160,
+        channels: Sequence[int] = CHANNELS,
+        hidden: int = HIDDEN,
+    ) -> None:
+        super().__init__()
+        self.latent_dim, self.height, self.width = latent_dim, height, width
+        self.channels, self.hidden = tuple(int(c) for c in channels), int(hidden)
+        self.encoder = Encoder(latent_dim, height, width, channels, hidden)
+        self.decoder = Decoder(latent_dim, height, width, channels)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mu, logvar = self.encoder(x)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
+        return self.decoder(z), mu, logvar
+
+
+def vae_loss(
+    recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, mse, kl): squared error summed over pixels and KL to N(0, I), each averaged over the batch."""
+    if recon.shape != target.shape:
+        raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} differ in shape")
+    batch = recon.shape[0]
+    mse = (recon - target).pow(2).sum() / batch
+    kl = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum() / batch
+    return mse + kl_weight * kl, mse, kl
+
+
+def save_vae(path: str | Path, model: VAE, cfg_dict: dict[str, Any] | None = None) -> None:
+    """Write the checkpoint atomically; ``cfg_dict`` (plain values, e.g. the vae config) is stored with it."""
+    checkpoint = {
+        "format": FORMAT,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "latent_dim": model.latent_dim,
+        "image_shape": [model.height, model.width, 3],
+        "channels": list(model.channels),
+        "hidden": model.hidden,
+        "config": dict(cfg_dict or {}),
+    }
+    with atomic.target(path, suffix=".pt") as tmp:
+        torch.save(checkpoint, tmp)
+
+
+def load_vae(path: str | Path) -> VAE:
+    """The VAE of a checkpoint written by :func:`save_vae`, in eval mode."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"VAE checkpoint not found: {path} (run the train_vae stage)")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise StageError(f"VAE checkpoint unreadable: {path}: {exc}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
+        found = checkpoint.get("format") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise StageError(f"VAE checkpoint {path}: format {found!r}, expected {FORMAT!r}")
+    try:
+        height, width, _ = checkpoint["image_shape"]
+        model = VAE(
+            int(checkpoint["latent_dim"]),
+            int(height),
+            int(width),
+            checkpoint.get("channels", CHANNELS),
+            checkpoint.get("hidden", HIDDEN),
+        )
+        model.load_state_dict(checkpoint["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise StageError(f"VAE checkpoint {path} does not hold a valid model: {exc}") from None
+    return model.eval()
+
+
+# --- the train_vae stage -------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class EpochStats:
+    epoch: int
+    train_loss: float
+    train_kl: float
+    val_loss: float
+    val_mse_per_pixel: float
+    frames_per_s: float
+
+
+@torch.no_grad()
+def evaluate(model: VAE, frames: np.ndarray, index: np.ndarray, batch_size: int, kl_weight: float) -> tuple[float, float]:
+    """(loss per frame, squared error per pixel value) over ``frames[index]``, decoding the mean."""
+    model.eval()
+    total = sq_err = 0.0
+    for start in range(0, len(index), batch_size):
+        x = torch.from_numpy(frames[index[start : start + batch_size]])
+        recon, mu, logvar = model(x)
+        loss, mse, _ = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight)
+        total += loss.item() * len(x)
+        sq_err += mse.item() * len(x)
+    return total / len(index), sq_err / (len(index) * 3 * frames.shape[1] * frames.shape[2])
+
+
+def train_epoch(
+    model: VAE,
+    optimizer: torch.optim.Optimizer,
+    frames: np.ndarray,
+    index: np.ndarray,
+    batch_size: int,
+    kl_weight: float,
+    generator: torch.Generator,
+    desc: str,
+) -> tuple[float, float, float]:
+    """One pass over ``frames[index]`` in shuffled batches; (loss per frame, KL per frame, frames/s)."""
+    from tqdm import tqdm
+
+    model.train()
+    order = index[torch.randperm(len(index), generator=generator).numpy()]
+    total = kl_sum = 0.0
+    started = time.perf_counter()
+    bar = tqdm(range(0, len(order), batch_size), desc=desc, unit="batch", leave=False)
+    for start in bar:
+        # frames stay uint8 in memory; only the batch becomes float
+        x = torch.from_numpy(frames[order[start : start + batch_size]])
+        recon, mu, logvar = model(x)
+        loss, _, kl = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total += loss.item() * len(x)
+        kl_sum += kl.item() * len(x)
+        bar.set_postfix(loss=f"{loss.item():.1f}")
+    bar.close()
+    seconds = time.perf_counter() - started
+    return total / len(order), kl_sum / len(order), len(order) / seconds
+
+
+def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded (train, val) index split; at least one frame on each side."""
+    if n < 2:
+        raise StageError(f"the VAE needs at least 2 frames (one for validation), got {n}")
+    n_val = min(max(1, round(n * val_fraction)), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def reconstruction_grid(inputs: np.ndarray, recons: np.ndarray, path: Path) -> None:
+    """PNG with the input frames on top and their reconstructions below, written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    n = len(inputs)
+    h, w = inputs.shape[1:3]
+    fig = Figure(figsize=(2.0 * n * w / max(h, w) + 0.5, 4.5))
+    FigureCanvasAgg(fig)  # Agg without touching the global pyplot backend
+    axes = fig.subplots(2, n, squeeze=False)
+    for i in range(n):
+        for row, (img, title) in enumerate(((inputs[i], "input"), (recons[i], "reconstruction"))):
+            ax = axes[row][i]
+            ax.imshow(img)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_ylabel(title)
+    fig.tight_layout()
+    with atomic.target(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+
+
+def loss_csv(history: list[EpochStats]) -> str:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(["epoch", "train_loss", "val_loss"])
+    for s in history:
+        writer.writerow([s.epoch, f"{s.train_loss:.6g}", f"{s.val_loss:.6g}"])
+    return out.getvalue()
+
+
+def train_vae_stage(cfg: Config) -> None:
+    """The DVC stage: frames → models/vae.pt, the loss plot, metrics and a reconstruction grid."""
+    import mlflow
+
+    from edgedrive import shards, tracking
+
+    v = cfg.vae
+    frames = shards.load_frames(cfg.paths.frames)
+    assert isinstance(frames, np.ndarray)
+    n, height, width = frames.shape[:3]
+    if (height, width) != (cfg.env.image.height, cfg.env.image.width):
+        raise StageError(
+            f"frames in {cfg.paths.frames} are {height}x{width}, env.image says "
+            f"{cfg.env.image.height}x{cfg.env.image.width} (re-run the collect stage)"
+        )
+    train_idx, val_idx = split_indices(n, v.val_fraction, v.seed)
+    torch.set_num_threads(v.num_threads)
+    torch.manual_seed(v.seed)
+    generator = torch.Generator().manual_seed(v.seed)
+    model = VAE(v.latent_dim, height, width)
+    optimizer = torch.optim.Adam(model.parameters(), lr=v.lr)
+    log.info("training on %d frames, validating on %d, %d epochs", len(train_idx), len(val_idx), v.epochs)
+
+    plot_csv = Path(cfg.paths.plots) / "train_vae" / "loss.csv"
+    metrics_json = Path(cfg.paths.metrics) / "train_vae.json"
+    grid_png = Path(cfg.paths.reports) / "vae_reconstructions.png"
+    history: list[EpochStats] = []
+    started = time.perf_counter()
+    with tracking.stage_run("train_vae", cfg):
+        for epoch in range(1, v.epochs + 1):
+            train_loss, train_kl, fps = train_epoch(
+                model, optimizer, frames, train_idx, v.batch_size, v.kl_weight, generator, f"epoch {epoch}/{v.epochs}"
+            )
+            val_loss, val_mse_px = evaluate(model, frames, val_idx, v.batch_size, v.kl_weight)
+            stats = EpochStats(epoch, train_loss, train_kl, val_loss, val_mse_px, fps)
+            history.append(stats)
+            mlflow.log_metrics(
+                {
+                    "train_loss": train_loss,
+                    "val_loss": val_loss,
+                    "val_mse_per_pixel": val_mse_px,
+                    "train_kl": train_kl,
+                    "vae_frames_per_s": fps,
+                },
+                step=epoch,
+            )
+            log.info(
+                "epoch %d/%d train_loss %.2f val_loss %.2f val_mse_per_pixel %.5f train_kl %.2f, %.1f frames/s",
+                epoch, v.epochs, train_loss, val_loss, val_mse_px, train_kl, fps,
+            )
+        seconds = time.perf_counter() - started
+
+        # outputs only now, each renamed into place, so an interrupted run leaves none
+        shown = val_idx[: min(v.grid_images, len(val_idx))]
+        model.eval()
+        with torch.no_grad():
+            recon = model(torch.from_numpy(frames[shown]))[0]
+        recon_img = (recon.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+        reconstruction_grid(frames[shown], recon_img, grid_png)
+        atomic.write_text(plot_csv, loss_csv(history))
+        last = history[-1]
+        atomic.write_json(
+            metrics_json,
+            {
+                "train_loss": last.train_loss,
+                "val_loss": last.val_loss,
+                "val_mse_per_pixel": last.val_mse_per_pixel,
+                "frames_per_s": last.frames_per_s,
+                "n_train": len(train_idx),
+                "n_val": len(val_idx),
+                "epochs": v.epochs,
+                "seconds": round(seconds, 2),
+            },
+        )
+        save_vae(cfg.paths.vae, model, dataclasses.asdict(v))
+        for path in (grid_png, plot_csv, metrics_json):
+            mlflow.log_artifact(str(path))
