@@ -18,3 +18,4 @@ ppo:
   actor_hidden: [64, 64]
   critic_hidden: [64, 64]
   checkpoint_every_iterations: 1
+  eval_episodes: 1

@@ -19,4 +19,5 @@ critic_hidden: [500, 300, 100]
 latent_clip: 5.0
 nav_scale: [10.0, 1.0, 1.0, 3.0, 0.5]
 checkpoint_every_iterations: 5
+eval_episodes: 3
 seed: 0

@@ -174,6 +174,8 @@ class PpoConfig:
     """Divisors normalising speed (m/s), throttle, steer, lane offset (m), heading error (rad)."""
     checkpoint_every_iterations: int
     """Iterations between resumable checkpoints."""
+    eval_episodes: int
+    """Evaluation episodes (from the route's start, σ = sigma_min) after training."""
     seed: int
     """Seed of the networks and the environments."""
 
@@ -331,7 +333,7 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
     """Flat ``a.b.c -> value`` view of a config, for MLflow params."""
     if dataclasses.is_dataclass(obj):
         obj = dataclasses.asdict(obj)
-    out: dict[str, Any]
+    out: dict[str, Any] = {}
     for key, value in obj.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):

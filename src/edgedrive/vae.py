@@ -214,7 +214,9 @@ class EpochStats:
 
 
 @torch.no_grad()
-def evaluate(model: VAE, frames: np.ndarray, index: np.ndarray, batch_size: int, kl_weight: float) -> tuple[float, float]:
+def evaluate(
+    model: VAE, frames: np.ndarray, index: np.ndarray, batch_size: int, kl_weight: float
+) -> tuple[float, float]:
     """(loss per frame, squared error per pixel value) over ``frames[index]``, decoding the mean."""
     model.eval()
     total = sq_err = 0.0
@@ -255,7 +257,7 @@ def train_epoch(
         optimizer.step()
         total += loss.item() * len(x)
         kl_sum += kl.item() * len(x)
-        bar.set_postfix(loss=f"{loss.item():.1f}")
+        bar.set_postfix(loss=f"{loss.item():.1f}", refresh=False)
     bar.close()
     seconds = time.perf_counter() - started
     return total / len(order), kl_sum / len(order), len(order) / seconds
@@ -277,7 +279,8 @@ def reconstruction_grid(inputs: np.ndarray, recons: np.ndarray, path: Path) -> N
 
     n = len(inputs)
     h, w = inputs.shape[1:3]
-    fig = Figure(figsize=(2.0 * n * w / max(h, w) + 0.5, 4.5))
+    col = 2.0  # inches per image column; rows keep the frame's aspect
+    fig = Figure(figsize=(col * n + 0.6, 2 * col * h / w + 0.5))
     FigureCanvasAgg(fig)  # Agg without touching the global pyplot backend
     axes = fig.subplots(2, n, squeeze=False)
     for i in range(n):

@@ -92,15 +92,17 @@ class DriveEnv(gym.Env):
         return {"pixels": self.renderer.render(ego, self.sim.road.vehicles), "nav": nav}
 
     def _info(self, pose: Pose, outcome: str) -> dict[str, Any]:
+        # np.float64 is a float subclass with a dtype, which TorchRL's info reader needs.
         steps = max(self.steps, 1)
+        f = np.float64
         return {
-            "route_distance": float(self.route_distance),
-            "episode_distance": float(self.route_distance - self.start_distance),
-            "mean_abs_offset": float(self.abs_offset_sum / steps),
-            "speed_kmh": float(self.sim.vehicle.speed * KMH_PER_MS),
+            "route_distance": f(self.route_distance),
+            "episode_distance": f(self.route_distance - self.start_distance),
+            "mean_abs_offset": f(self.abs_offset_sum / steps),
+            "speed_kmh": f(self.sim.vehicle.speed * KMH_PER_MS),
             "outcome": OUTCOMES.index(outcome),
-            "route_complete": float(outcome == "route_complete"),
-            "checkpoint_m": float(last_checkpoint(self.route_distance, self.cfg.checkpoint_every_m)),
+            "route_complete": f(outcome == "route_complete"),
+            "checkpoint_m": f(last_checkpoint(self.route_distance, self.cfg.checkpoint_every_m)),
         }
 
     # ---- dynamics ------------------------------------------------------------------------------

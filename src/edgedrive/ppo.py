@@ -1,0 +1,481 @@
+"""The thesis's PPO on TorchRL, top to bottom: environment with the frozen VAE encoder, actor-critic,
+fixed-σ exploration schedule, GAE, clipped loss with entropy bonus, resumable training loop.
+
+TorchRL pieces: ``GymWrapper`` + a ``Transform`` that encodes frames in the collector workers (so the
+learner sees only the 100-d state and pixels never cross process boundaries), ``MultiSyncCollector``
+(``Collector`` with one worker), ``ProbabilisticActor`` over an ``IndependentNormal`` whose scale is the
+scheduled σ, ``GAE`` and ``ClipPPOLoss``.
+
+Note on the entropy bonus: with σ fixed by the schedule the Gaussian's entropy does not depend on the
+network's parameters, so the bonus is logged but contributes no gradient (as in the thesis's code).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import math
+import signal
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, ExcludeTransform, GymWrapper, RewardSum, StepCounter, Transform, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from edgedrive import atomic, tracking
+from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks, state_dim
+from edgedrive.config import Config, EnvConfig, PpoConfig
+from edgedrive.rl_math import sigma_schedule
+from edgedrive.sim.env import DriveEnv
+from edgedrive.stage import StageError
+from edgedrive.vae import MeanEncoder, load_vae
+
+log = logging.getLogger(__name__)
+
+INFO_KEYS = ("route_distance", "episode_distance", "mean_abs_offset", "speed_kmh", "route_complete")
+POLICY_FORMAT = "edgedrive.policy/1"
+CHECKPOINT_FORMAT = "edgedrive.ppo-checkpoint/1"
+
+
+# ---- environment -------------------------------------------------------------------------------
+class EncodeFrame(Transform):
+    """pixels (H, W, 3) uint8 + nav (5) → state (latent_dim + 5), with the frozen VAE mean encoder."""
+
+    def __init__(self, encoder: MeanEncoder, builder: StateBuilder, latent_dim: int) -> None:
+        super().__init__(in_keys=["pixels", "nav"], out_keys=["state"])
+        self.encoder = encoder.eval().requires_grad_(False)
+        self.builder = builder
+        self.latent_dim = latent_dim
+
+    @torch.no_grad()
+    def _call(self, td: TensorDictBase) -> TensorDictBase:
+        pixels = td.get("pixels")
+        batch = pixels.shape[:-3]
+        latent = self.encoder(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*batch, self.latent_dim)
+        td.set("state", self.builder(latent, td.get("nav")))
+        return td
+
+    def _reset(self, td: TensorDictBase, td_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(td_reset)
+
+    def transform_observation_spec(self, spec):
+        spec["state"] = Unbounded(
+            shape=(*spec.shape, state_dim(self.latent_dim)), dtype=torch.float32, device=spec.device
+        )
+        return spec
+
+
+def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_scale: list[float], seed: int):
+    """The training env as TorchRL sees it (a top-level function so collector workers can rebuild it)."""
+    torch.set_num_threads(1)  # one core per worker; the learner uses both between collections
+    vae = load_vae(vae_path)
+    gym_env = DriveEnv(env_cfg, training=True)
+    base = GymWrapper(gym_env)
+    base.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS)))
+    env = TransformedEnv(
+        base,
+        Compose(
+            EncodeFrame(MeanEncoder(vae.encoder), StateBuilder(latent_clip, nav_scale), vae.latent_dim),
+            ExcludeTransform("pixels"),
+            RewardSum(),
+            StepCounter(),
+        ),
+    )
+    env.set_seed(seed)
+    return env
+
+
+# ---- policy ------------------------------------------------------------------------------------
+@dataclass
+class Agent:
+    actor_mean: ActorMean
+    critic: Critic
+    scale: FixedScale
+    policy: ProbabilisticActor
+    value: ValueOperator
+
+
+def build_agent(cfg: PpoConfig, latent_dim: int) -> Agent:
+    actor_mean, critic = build_networks(cfg, latent_dim)
+    scale = FixedScale(cfg.sigma_start)
+    params = TensorDictSequential(
+        TensorDictModule(actor_mean, in_keys=["state"], out_keys=["loc"]),
+        TensorDictModule(scale, in_keys=["loc"], out_keys=["scale"]),
+    )
+    policy = ProbabilisticActor(
+        params,
+        in_keys=["loc", "scale"],
+        distribution_class=IndependentNormal,
+        return_log_prob=True,
+    )
+    value = ValueOperator(critic, in_keys=["state"])
+    return Agent(actor_mean, critic, scale, policy, value)
+
+
+# ---- bookkeeping -------------------------------------------------------------------------------
+def fingerprint(cfg: Config, vae_path: str) -> str:
+    """What a checkpoint must match to be resumed: the env, PPO config and the VAE weights."""
+    digest = hashlib.sha256(json.dumps({"env": asdict(cfg.env), "ppo": asdict(cfg.ppo)}, sort_keys=True).encode())
+    digest.update(Path(vae_path).read_bytes())
+    return digest.hexdigest()
+
+
+def episode_stats(data: TensorDictBase) -> dict[str, float]:
+    """Means over the episodes that ended in this batch (nothing when none ended)."""
+    done = data["next", "done"].squeeze(-1)
+    n = int(done.sum())
+    if n == 0:
+        return {"episodes_ended": 0.0}
+    nxt = data["next"]
+    pick = lambda key: nxt[key][done].float().reshape(n)  # noqa: E731
+    return {
+        "episodes_ended": float(n),
+        "episode_reward": float(pick("episode_reward").mean()),
+        "episode_distance": float(pick("episode_distance").mean()),
+        "lane_deviation": float(pick("mean_abs_offset").mean()),
+        "route_completion_rate": float(pick("route_complete").mean()),
+        "episode_length": float(data["next", "step_count"][done].float().mean()) if "step_count" in nxt.keys() else math.nan,
+    }
+
+
+class _Stop:
+    """SIGTERM → KeyboardInterrupt, so DVC's or a user's kill stops at a clean point."""
+
+    def __enter__(self):
+        self._old = signal.signal(signal.SIGTERM, self._raise)
+        return self
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGTERM, self._old)
+        return False
+
+
+def save_policy(path: Path, agent: Agent, cfg: Config, latent_dim: int, extra: dict) -> None:
+    with atomic.target(path) as tmp:
+        torch.save(
+            {
+                "format": POLICY_FORMAT,
+                "actor": agent.actor_mean.state_dict(),
+                "critic": agent.critic.state_dict(),
+                "latent_dim": latent_dim,
+                "actor_hidden": list(cfg.ppo.actor_hidden),
+                "critic_hidden": list(cfg.ppo.critic_hidden),
+                "latent_clip": cfg.ppo.latent_clip,
+                "nav_scale": list(cfg.ppo.nav_scale),
+                "eval_sigma": cfg.ppo.sigma_min,
+                **extra,
+            },
+            tmp,
+        )
+
+
+def load_policy(path: str | Path) -> dict:
+    """The policy file written by train_ppo (weights + what is needed to rebuild the networks)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"policy file not found: {path} (run the train_ppo stage)")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise StageError(f"policy file unreadable: {path}: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
+        raise StageError(f"not an edgedrive policy file: {path}")
+    return data
+
+
+# ---- training ----------------------------------------------------------------------------------
+def make_collector(cfg: Config, policy, frames: int):
+    p = cfg.ppo
+    factories = [
+        functools.partial(
+            make_torchrl_env, cfg.env, cfg.paths.vae, p.latent_clip, list(p.nav_scale), p.seed + 1000 * (i + 1)
+        )
+        for i in range(p.num_workers)
+    ]
+    if p.num_workers == 1:
+        return Collector(
+            factories[0],
+            policy,
+            frames_per_batch=p.frames_per_batch,
+            total_frames=frames,
+            auto_register_policy_transforms=False,
+        )
+    return MultiSyncCollector(
+        factories,
+        policy,
+        frames_per_batch=p.frames_per_batch,
+        total_frames=frames,
+        cat_results="stack",
+        auto_register_policy_transforms=False,
+        # Workers keep a private copy of the weights (and of the σ buffer) and see new ones only after
+        # update_policy_weights_(): no rollout mixes two policy versions.
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+    )
+
+
+def train(cfg: Config, progress_every: int = 1) -> dict:
+    """Train PPO, resuming from ``paths.ppo_checkpoint`` when a matching checkpoint is there; write
+    ``paths.policy``, the per-iteration CSV plot and the metrics; return the metrics."""
+    p = cfg.ppo
+    if not Path(cfg.paths.vae).is_file():
+        raise FileNotFoundError(f"VAE model not found: {cfg.paths.vae} (run the train_vae stage)")
+    torch.manual_seed(p.seed)
+    latent_dim = load_vae(cfg.paths.vae).latent_dim
+    agent = build_agent(p, latent_dim)
+    advantage = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=agent.value, average_gae=False)
+    loss_module = ClipPPOLoss(
+        agent.policy,
+        agent.value,
+        clip_epsilon=p.clip_epsilon,
+        entropy_bonus=True,
+        entropy_coeff=p.entropy_coef,
+        critic_coeff=p.critic_coef,
+        loss_critic_type="smooth_l1",
+        normalize_advantage=True,
+    )
+    optim = torch.optim.Adam(loss_module.parameters(), lr=p.lr)
+
+    ckpt_path = Path(cfg.paths.ppo_checkpoint) / "last.pt"
+    fp = fingerprint(cfg, cfg.paths.vae)
+    state = {"iteration": 0, "frames": 0, "episodes": 0, "history": []}
+    if ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ckpt.get("format") == CHECKPOINT_FORMAT and ckpt.get("fingerprint") == fp:
+            agent.actor_mean.load_state_dict(ckpt["actor"])
+            agent.critic.load_state_dict(ckpt["critic"])
+            optim.load_state_dict(ckpt["optim"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            state = ckpt["state"]
+            log.info("resumed from checkpoint %s at iteration %d (%d frames)", ckpt_path, state["iteration"], state["frames"])
+        else:
+            log.info("ignoring checkpoint %s: it belongs to another config or VAE", ckpt_path)
+    agent.scale.set(sigma_schedule(state["episodes"], p.sigma_start, p.sigma_decay, p.sigma_decay_every_episodes, p.sigma_min))
+
+    remaining = p.total_frames - state["frames"]
+    import mlflow
+
+    torch.set_num_threads(2)
+    if remaining > 0:
+        collector = make_collector(cfg, agent.policy, remaining)
+        t_last = time.perf_counter()
+        try:
+            with _Stop():
+                for data in collector:
+                    t_collected = time.perf_counter()
+                    frames = data.numel()
+                    with torch.no_grad():
+                        advantage(data)
+                    flat = data.reshape(-1)
+                    sums: dict[str, float] = {}
+                    n_updates = 0
+                    for _ in range(p.ppo_epochs):
+                        for idx in torch.randperm(flat.numel()).split(p.minibatch_size):
+                            out = loss_module(flat[idx])
+                            loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                            optim.zero_grad()
+                            loss.backward()
+                            torch.nn.utils.clip_grad_norm_(loss_module.parameters(), p.max_grad_norm)
+                            optim.step()
+                            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction"):
+                                if key in out.keys():
+                                    sums[key] = sums.get(key, 0.0) + float(out[key].detach().mean())
+                            n_updates += 1
+                    stats = episode_stats(data)
+                    state["iteration"] += 1
+                    state["frames"] += frames
+                    state["episodes"] += int(stats["episodes_ended"])
+                    sigma_used = float(agent.scale.sigma)
+                    sigma = sigma_schedule(state["episodes"], p.sigma_start, p.sigma_decay, p.sigma_decay_every_episodes, p.sigma_min)
+                    agent.scale.set(sigma)
+                    collector.update_policy_weights_()
+                    now = time.perf_counter()
+                    row = {
+                        "iteration": state["iteration"],
+                        "frames": state["frames"],
+                        "episodes": state["episodes"],
+                        "sigma": sigma_used,
+                        **stats,
+                        "policy_loss": sums.get("loss_objective", 0.0) / n_updates,
+                        "value_loss": sums.get("loss_critic", 0.0) / n_updates,
+                        "entropy_loss": sums.get("loss_entropy", 0.0) / n_updates,
+                        "entropy": sums.get("entropy", 0.0) / n_updates,
+                        "approx_kl": sums.get("kl_approx", 0.0) / n_updates,
+                        "clip_fraction": sums.get("clip_fraction", 0.0) / n_updates,
+                        "collect_frames_per_s": frames / max(t_collected - t_last, 1e-9),
+                        "frames_per_s": frames / max(now - t_last, 1e-9),
+                    }
+                    t_last = now
+                    state["history"].append(row)
+                    mlflow.log_metrics(_mlflow_names(row), step=state["iteration"])
+                    if state["iteration"] % progress_every == 0:
+                        log.info(
+                            "it %d frames %d episodes %d sigma %.2f reward %.2f distance %.1f fps %.0f",
+                            row["iteration"], row["frames"], row["episodes"], sigma_used,
+                            row.get("episode_reward", math.nan), row.get("episode_distance", math.nan), row["frames_per_s"],
+                        )
+                    if state["iteration"] % p.checkpoint_every_iterations == 0:
+                        _save_checkpoint(ckpt_path, agent, optim, state, fp)
+        finally:
+            collector.shutdown()
+    return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path}
+
+
+def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str) -> None:
+    with atomic.target(path) as tmp:
+        torch.save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "fingerprint": fp,
+                "actor": agent.actor_mean.state_dict(),
+                "critic": agent.critic.state_dict(),
+                "optim": optim.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "state": state,
+            },
+            tmp,
+        )
+
+
+MLFLOW_NAMES = {
+    "episode_reward": "charts/episode_reward",
+    "episode_distance": "charts/episode_distance",
+    "lane_deviation": "charts/lane_deviation",
+    "route_completion_rate": "charts/route_completion_rate",
+    "episode_length": "charts/episode_length",
+    "episodes": "charts/episodes",
+    "episodes_ended": "charts/episodes_ended",
+    "sigma": "charts/sigma",
+    "frames": "charts/frames",
+    "frames_per_s": "charts/SPS",
+    "collect_frames_per_s": "charts/collect_SPS",
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy_loss": "losses/entropy_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "clip_fraction": "losses/clipfrac",
+}
+
+
+def _mlflow_names(row: dict) -> dict[str, float]:
+    return {MLFLOW_NAMES[k]: float(v) for k, v in row.items() if k in MLFLOW_NAMES and math.isfinite(float(v))}
+
+
+# ---- evaluation --------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sigma: float, seed: int) -> list[dict]:
+    """Episodes in evaluation mode (always from the route's start) with exploration noise ``sigma``."""
+    env = DriveEnv(cfg.env, training=False)
+    builder = StateBuilder(cfg.ppo.latent_clip, list(cfg.ppo.nav_scale))
+    rng = np.random.default_rng(seed)
+    results = []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            latent = encoder(torch.from_numpy(obs["pixels"][None]))
+            state = builder(latent, torch.from_numpy(obs["nav"][None]))
+            mean = agent.actor_mean(state)[0].numpy()
+            action = mean + sigma * rng.standard_normal(2).astype(np.float32)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += reward
+            steps += 1
+            done = terminated or truncated
+        results.append(
+            {
+                "reward": total,
+                "distance_m": info["route_distance"],
+                "completed": info["route_complete"],
+                "mean_abs_offset_m": info["mean_abs_offset"],
+                "steps": steps,
+            }
+        )
+    env.close()
+    return results
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [("episode_reward", "episode reward"), ("episode_distance", "distance (m)"), ("sigma", "σ")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3))
+    for ax, (key, label) in zip(axes, keys):
+        xs = [r["episodes"] for r in history if key in r]
+        ys = [r[key] for r in history if key in r]
+        ax.plot(xs, ys)
+        ax.set_xlabel("episodes")
+        ax.set_ylabel(label)
+    fig.tight_layout()
+    with atomic.target(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+CSV_COLUMNS = ("iteration", "frames", "episodes", "sigma", "episode_reward", "episode_distance", "lane_deviation", "frames_per_s")
+
+
+def history_csv(history: list[dict]) -> str:
+    lines = [",".join(CSV_COLUMNS)]
+    for row in history:
+        lines.append(",".join("" if row.get(c) is None else f"{row.get(c, math.nan):.6g}" for c in CSV_COLUMNS))
+    return "\n".join(lines) + "\n"
+
+
+def train_ppo_stage(cfg: Config) -> None:
+    """DVC stage ``train_ppo``."""
+    with tracking.stage_run("train_ppo", cfg):
+        import mlflow
+
+        start = time.perf_counter()
+        result = train(cfg)
+        seconds = time.perf_counter() - start
+        agent, state = result["agent"], result["state"]
+        encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
+        eval_sigma = cfg.ppo.sigma_min
+        episodes = evaluate(cfg, agent, encoder, cfg.ppo.eval_episodes, eval_sigma, seed=cfg.ppo.seed + 10**6)
+        history = state["history"]
+        fps = [r["frames_per_s"] for r in history[1:]] or [r["frames_per_s"] for r in history]
+        metrics = {
+            "frames": state["frames"],
+            "iterations": state["iteration"],
+            "episodes": state["episodes"],
+            "seconds": round(seconds, 1),
+            "frames_per_s_median": float(np.median(fps)) if fps else 0.0,
+            "final_sigma": float(agent.scale.sigma),
+            "eval_episodes": len(episodes),
+            "eval_sigma": eval_sigma,
+            "eval_distance_m_mean": float(np.mean([e["distance_m"] for e in episodes])),
+            "eval_reward_mean": float(np.mean([e["reward"] for e in episodes])),
+            "eval_completed": int(sum(e["completed"] for e in episodes)),
+            "eval_mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
+        }
+        plots = Path(cfg.paths.plots) / "train_ppo"
+        atomic.write_text(plots / "iterations.csv", history_csv(history))
+        plot_history(history, Path(cfg.paths.reports) / "ppo_learning_curves.png")
+        save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
+        atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
+        mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
+        for artifact in (plots / "iterations.csv", Path(cfg.paths.reports) / "ppo_learning_curves.png", Path(cfg.paths.metrics) / "train_ppo.json"):
+            mlflow.log_artifact(str(artifact))
+        result["checkpoint"].unlink(missing_ok=True)  # finished: the next run starts afresh
+        log.info("train_ppo done: %s", metrics)
