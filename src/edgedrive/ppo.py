@@ -125,6 +125,24 @@ def build_agent(cfg: PpoConfig, latent_dim: int) -> Agent:
     return Agent(actor_mean, critic, scale, policy, value)
 
 
+def make_advantage(p: PpoConfig, agent: Agent) -> GAE:
+    """GAE(γ, λ) on the critic; terminated stops bootstrapping, truncated (step limit) does not."""
+    return GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=agent.value, average_gae=False)
+
+
+def make_loss(p: PpoConfig, agent: Agent) -> ClipPPOLoss:
+    return ClipPPOLoss(
+        agent.policy,
+        agent.value,
+        clip_epsilon=p.clip_epsilon,
+        entropy_bonus=True,
+        entropy_coeff=p.entropy_coef,
+        critic_coeff=p.critic_coef,
+        loss_critic_type="smooth_l1",
+        normalize_advantage=True,
+    )
+
+
 # ---- bookkeeping -------------------------------------------------------------------------------
 def fingerprint(cfg: Config, vae_path: str) -> str:
     """What a checkpoint must match to be resumed: the env, PPO config and the VAE weights."""
@@ -239,17 +257,8 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
     torch.manual_seed(p.seed)
     latent_dim = load_vae(cfg.paths.vae).latent_dim
     agent = build_agent(p, latent_dim)
-    advantage = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=agent.value, average_gae=False)
-    loss_module = ClipPPOLoss(
-        agent.policy,
-        agent.value,
-        clip_epsilon=p.clip_epsilon,
-        entropy_bonus=True,
-        entropy_coeff=p.entropy_coef,
-        critic_coeff=p.critic_coef,
-        loss_critic_type="smooth_l1",
-        normalize_advantage=True,
-    )
+    advantage = make_advantage(p, agent)
+    loss_module = make_loss(p, agent)
     optim = torch.optim.Adam(loss_module.parameters(), lr=p.lr)
 
     ckpt_path = Path(cfg.paths.ppo_checkpoint) / "last.pt"

@@ -1,0 +1,92 @@
+env:
+  simulation_frequency: 15
+  policy_frequency: 5
+  route_length_m: 500.0
+  checkpoint_every_m: 100.0
+  route_lane: 0
+  start_longitudinal_m: 5.0
+  initial_speed_kmh: 22.0
+  min_speed_kmh: 15.0
+  target_speed_kmh: 25.0
+  max_speed_kmh: 35.0
+  max_lane_offset_m: 3.0
+  max_heading_error_deg: 20.0
+  speed_grace_steps: 10
+  max_steps: 1500
+  failure_penalty: -10.0
+  other_vehicles: 3
+  traffic_min_speed_kmh: 18.0
+  traffic_max_speed_kmh: 30.0
+  spawn_clearance_m: 25.0
+  restart_from_checkpoint: true
+  image:
+    width: 160
+    height: 80
+    pixels_per_m: 2.0
+    ego_column: 48
+collect:
+  frames: 12000
+  shard_size: 1000
+  seed: 0
+  offset_amplitude_m: 2.0
+  speed_low_kmh: 12.0
+  speed_high_kmh: 38.0
+  random_action_prob: 0.05
+  steer_noise: 0.15
+vae:
+  latent_dim: 95
+  epochs: 10
+  batch_size: 64
+  lr: 0.0001
+  kl_weight: 1.0
+  val_fraction: 0.1
+  seed: 0
+  num_threads: 2
+  grid_images: 8
+ppo:
+  total_frames: 300000
+  frames_per_batch: 2048
+  num_workers: 2
+  ppo_epochs: 4
+  minibatch_size: 256
+  lr: 0.0001
+  gamma: 0.99
+  lmbda: 0.95
+  clip_epsilon: 0.2
+  entropy_coef: 0.001
+  critic_coef: 0.5
+  max_grad_norm: 0.5
+  sigma_start: 0.4
+  sigma_decay: 0.05
+  sigma_decay_every_episodes: 300
+  sigma_min: 0.2
+  actor_hidden:
+  - 500
+  - 300
+  - 100
+  critic_hidden:
+  - 500
+  - 300
+  - 100
+  latent_clip: 5.0
+  nav_scale:
+  - 10.0
+  - 1.0
+  - 1.0
+  - 3.0
+  - 0.5
+  checkpoint_every_iterations: 5
+  eval_episodes: 3
+  seed: 0
+tracking:
+  tracking_uri: sqlite:///mlflow.db
+  experiment: edgedrive
+paths:
+  frames: data/frames
+  vae: models/vae.pt
+  policy: models/policy.pt
+  ppo_checkpoint: checkpoints/ppo
+  metrics: metrics
+  plots: plots
+  reports: reports
+experiment_name: default

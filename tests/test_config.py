@@ -1,0 +1,118 @@
+"""The Hydra groups mirror the dataclasses; params.yaml is what Hydra composes for the default; bad
+values are refused with the key named."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+from edgedrive import config as C
+from edgedrive.compose import CONF_DIR, compose_params
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GROUPS = {
+    "env": C.EnvConfig,
+    "collect": C.CollectConfig,
+    "vae": C.VaeConfig,
+    "ppo": C.PpoConfig,
+    "tracking": C.TrackingConfig,
+    "paths": C.PathsConfig,
+}
+
+
+def _assert_mirrors(data: dict, cls: type, where: str) -> None:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    assert set(data) == fields, f"{where}: keys {sorted(set(data) ^ fields)} differ from {cls.__name__}"
+    for name in fields:
+        if dataclasses.is_dataclass(hints[name]):
+            _assert_mirrors(data[name], hints[name], f"{where}.{name}")
+
+
+@pytest.mark.parametrize("group", sorted(GROUPS))
+def test_every_group_file_mirrors_its_dataclass(group):
+    files = sorted((CONF_DIR / group).glob("*.yaml"))
+    assert files
+    for path in files:
+        _assert_mirrors(yaml.safe_load(path.read_text()), GROUPS[group], str(path))
+
+
+def test_committed_params_yaml_is_the_default_composition():
+    committed = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert committed == compose_params(["experiment=default"])
+    assert committed == compose_params([])
+
+
+def test_dvc_hydra_composition_matches_ours_and_takes_overrides(tmp_path):
+    # The code path `dvc exp run -S ...` takes (hydra.enabled in .dvc/config).
+    from dvc.utils.hydra import compose_and_dump
+
+    out = tmp_path / "params.yaml"
+    compose_and_dump(out, str(CONF_DIR), None, "config", str(tmp_path), ["ppo.total_frames=200000"])
+    data = yaml.safe_load(out.read_text())
+    expected = compose_params(["ppo.total_frames=200000"])
+    assert data == expected and data["ppo"]["total_frames"] == 200000
+    compose_and_dump(out, str(CONF_DIR), None, "config", str(tmp_path), ["experiment=smoke"])
+    assert yaml.safe_load(out.read_text()) == compose_params(["experiment=smoke"])
+    dvc_config = (ROOT / ".dvc" / "config").read_text()
+    assert "[hydra]" in dvc_config and "enabled = True" in dvc_config
+
+
+def test_smoke_differs_only_in_size():
+    smoke, default = compose_params(["experiment=smoke"]), compose_params([])
+    assert smoke["experiment_name"] == "smoke"
+    assert smoke["ppo"]["total_frames"] < default["ppo"]["total_frames"]
+    assert smoke["env"]["route_length_m"] == default["env"]["route_length_m"]
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("ppo.lr", -1.0, "ppo.lr"),
+        ("ppo.lr", "fast", "ppo.lr"),
+        ("vae.val_fraction", 1.5, "vae.val_fraction"),
+        ("env.min_speed_kmh", 40.0, "env.min_speed_kmh"),
+        ("ppo.frames_per_batch", 100, "ppo.frames_per_batch"),
+        ("collect.no_such_key", 1, "no_such_key"),
+    ],
+)
+def test_invalid_value_is_refused_naming_the_key(key, value, message):
+    data = compose_params(["experiment=smoke"])
+    group, leaf = key.split(".")
+    data[group][leaf] = value
+    with pytest.raises(C.ConfigError, match=message):
+        C.from_dict(data)
+
+
+def test_stage_exits_2_naming_the_key_and_writes_nothing(tmp_path):
+    data = compose_params(["experiment=smoke"])
+    data["collect"]["frames"] = 0
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(data))
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "pipeline" / "collect.py")], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2
+    assert "collect.frames" in proc.stderr
+    assert not (tmp_path / "data").exists()
+
+
+def test_missing_params_file_is_named(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "pipeline" / "train_vae.py")], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2
+    assert "params.yaml" in proc.stderr
+
+
+def test_flatten_gives_dotted_keys():
+    cfg = C.from_dict(compose_params(["experiment=smoke"]))
+    flat = C.flatten(cfg)
+    assert flat["env.image.width"] == 160
+    assert flat["ppo.actor_hidden"] == [64, 64]

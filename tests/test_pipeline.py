@@ -1,0 +1,142 @@
+"""The training half for real: `dvc repro` of collect → train_vae → train_ppo on experiment=smoke in a
+temporary copy, its MLflow runs, an idempotent second repro, an interrupted train_ppo that resumes, and
+stages refusing missing inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from edgedrive.compose import compose_params
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def _run(args, cwd, timeout=900, env=None):
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def _dvc(*args, cwd):
+    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def smoke_repo(tmp_path_factory) -> Path:
+    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
+    repo = tmp_path_factory.mktemp("smoke-repo")
+    for name in ("dvc.yaml", "pipeline", "conf"):
+        src = ROOT / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
+    shutil.copytree(ROOT / "src", repo / "src")  # stage deps (code) are paths inside the repo
+    (repo / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"]), sort_keys=False))
+    assert _run(["git", "init", "-q"], cwd=repo).returncode == 0
+    assert _dvc("init", "-q", cwd=repo).returncode == 0
+    proc = _dvc("repro", cwd=repo)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return repo
+
+
+def test_repro_writes_every_declared_output(smoke_repo):
+    for rel in (
+        "data/frames/manifest.json",
+        "models/vae.pt",
+        "models/policy.pt",
+        "metrics/collect.json",
+        "metrics/train_vae.json",
+        "metrics/train_ppo.json",
+        "plots/train_vae/loss.csv",
+        "plots/train_ppo/iterations.csv",
+        "reports/vae_reconstructions.png",
+        "reports/ppo_learning_curves.png",
+        "dvc.lock",
+    ):
+        assert (smoke_repo / rel).is_file(), rel
+    collect = json.loads((smoke_repo / "metrics/collect.json").read_text())
+    assert collect["frames"] == 300 and collect["shards"] == 3
+    ppo = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())
+    assert ppo["frames"] >= 512 and ppo["eval_episodes"] == 1
+    # finished: the resumable checkpoint is gone, so the next run starts afresh
+    assert not (smoke_repo / "checkpoints/ppo/last.pt").exists()
+    rows = (smoke_repo / "plots/train_ppo/iterations.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,frames,episodes,sigma") and len(rows) == 1 + ppo["iterations"]
+
+
+def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{smoke_repo / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("edgedrive")
+    runs = client.search_runs([exp.experiment_id])
+    by_stage = {r.data.tags["stage"]: r for r in runs}
+    assert set(by_stage) == {"collect", "train_vae", "train_ppo"}
+    for run in runs:
+        assert run.data.tags["git_commit"]
+        assert run.data.params["ppo.clip_epsilon"] == "0.2"
+        assert run.data.params["experiment_name"] == "smoke"
+    vae_epochs = client.get_metric_history(by_stage["train_vae"].info.run_id, "val_loss")
+    assert [m.step for m in vae_epochs] == [1, 2] or [m.step for m in vae_epochs] == [0, 1]
+    ppo_run = by_stage["train_ppo"].info.run_id
+    iterations = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())["iterations"]
+    for key in ("charts/sigma", "charts/SPS", "losses/policy_loss", "losses/value_loss", "losses/approx_kl", "losses/clipfrac", "losses/entropy"):
+        assert len(client.get_metric_history(ppo_run, key)) == iterations, key
+    artifacts = {a.path for a in client.list_artifacts(ppo_run)}
+    assert {"iterations.csv", "ppo_learning_curves.png", "train_ppo.json"} <= artifacts
+
+
+def test_second_repro_is_up_to_date(smoke_repo):
+    proc = _dvc("repro", cwd=smoke_repo)
+    assert proc.returncode == 0
+    assert "up to date" in (proc.stdout + proc.stderr).lower()
+
+
+def test_interrupted_train_ppo_leaves_outputs_and_resumes(smoke_repo, tmp_path):
+    repo = tmp_path / "resume"
+    shutil.copytree(smoke_repo, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns", ".dvc"))
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["ppo"]["total_frames"] = 256 * 12
+    params["ppo"]["checkpoint_every_iterations"] = 1
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    policy_before = (repo / "models/policy.pt").read_bytes()
+    ckpt = repo / "checkpoints/ppo/last.pt"
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{repo / 'mlflow.db'}"}
+    proc = subprocess.Popen(
+        [sys.executable, "pipeline/train_ppo.py"], cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    deadline = time.monotonic() + 300
+    while not ckpt.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    assert ckpt.exists(), "no checkpoint appeared"
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode != 0, out[-2000:]
+    assert "interrupted" in out
+    assert (repo / "models/policy.pt").read_bytes() == policy_before  # nothing half-written
+    assert not list((repo / "models").glob(".*tmp*"))
+    params["ppo"]["total_frames"] = 256 * 12  # same config → the checkpoint is resumed
+    resumed = _run([sys.executable, "pipeline/train_ppo.py"], cwd=repo, env=env, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resumed from checkpoint" in resumed.stderr
+    metrics = json.loads((repo / "metrics/train_ppo.json").read_text())
+    assert metrics["frames"] == 256 * 12
+    assert not ckpt.exists()
+
+
+def test_missing_inputs_fail_clearly_without_outputs(tmp_path):
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"])))
+    proc = _run([sys.executable, str(ROOT / "pipeline/train_vae.py")], cwd=tmp_path)
+    assert proc.returncode == 1
+    assert "data/frames/manifest.json" in proc.stderr
+    proc = _run([sys.executable, str(ROOT / "pipeline/train_ppo.py")], cwd=tmp_path)
+    assert proc.returncode == 1
+    assert "models/vae.pt" in proc.stderr
+    assert not (tmp_path / "models").exists() or not any((tmp_path / "models").iterdir())

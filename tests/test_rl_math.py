@@ -1,0 +1,92 @@
+"""Known answers for the PPO maths, and TorchRL's GAE as train_ppo configures it against them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from edgedrive.agent import state_dim
+from edgedrive.ppo import build_agent, make_advantage
+from edgedrive.rl_math import gae_reference, sigma_schedule
+
+
+@pytest.mark.parametrize(
+    ("episodes", "expected"),
+    [(0, 0.4), (299, 0.4), (300, 0.35), (599, 0.35), (600, 0.3), (900, 0.25), (1200, 0.2), (5000, 0.2)],
+)
+def test_sigma_schedule_thesis(episodes, expected):
+    assert sigma_schedule(episodes, 0.4, 0.05, 300, 0.2) == pytest.approx(expected)
+
+
+def test_sigma_schedule_floor_and_bad_input():
+    assert sigma_schedule(10_000, 0.4, 0.05, 300, 0.1) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="episodes"):
+        sigma_schedule(-1, 0.4, 0.05, 300, 0.2)
+
+
+def test_gae_hand_computed():
+    # Three steps, the last terminates. gamma 0.5, lambda 0.5, by hand:
+    # delta2 = 1 - 1 = 0 ; delta1 = 1 + .5*1 - 1 = .5 ; delta0 = 1 + .5*1 - 1 = .5
+    # A2 = 0 ; A1 = .5 + .25*0 = .5 ; A0 = .5 + .25*.5 = .625
+    adv, target = gae_reference(
+        rewards=[1, 1, 1], values=[1, 1, 1], next_values=[1, 1, 5], terminated=[0, 0, 1], done=[0, 0, 1],
+        gamma=0.5, lmbda=0.5,
+    )
+    np.testing.assert_allclose(adv, [0.625, 0.5, 0.0])
+    np.testing.assert_allclose(target, [1.625, 1.5, 1.0])
+
+
+@pytest.mark.parametrize("gamma", [0.9, 0.99])
+def test_gae_constant_reward_bootstraps_to_one_over_one_minus_gamma(gamma):
+    # With V = 1/(1-gamma) everywhere and reward 1, every TD error is 0 at a truncation (bootstrapped),
+    # and A = -gamma/(1-gamma) at a termination (no value after it).
+    v = 1.0 / (1.0 - gamma)
+    adv, _ = gae_reference([1.0], [v], [v], terminated=[0], done=[1], gamma=gamma, lmbda=0.95)
+    assert adv[0] == pytest.approx(0.0)
+    adv, _ = gae_reference([1.0], [v], [v], terminated=[1], done=[1], gamma=gamma, lmbda=0.95)
+    assert adv[0] == pytest.approx(1.0 - v)
+
+
+@pytest.mark.parametrize("lmbda", [0.0, 0.95, 1.0])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_torchrl_gae_as_configured_matches_reference(lmbda, seed):
+    from edgedrive.compose import compose_params
+    from edgedrive.config import from_dict
+
+    cfg = from_dict(compose_params(["experiment=smoke", f"ppo.lmbda={lmbda}"]))
+    torch.manual_seed(seed)
+    agent = build_agent(cfg.ppo, latent_dim=95)
+    gae = make_advantage(cfg.ppo, agent)
+    rng = np.random.default_rng(seed)
+    T = 40
+    terminated = np.zeros(T, bool)
+    truncated = np.zeros(T, bool)
+    terminated[[7, 25]] = True
+    truncated[[15]] = True
+    state = torch.randn(T, state_dim(95))
+    next_state = torch.randn(T, state_dim(95))
+    reward = torch.from_numpy(rng.normal(size=(T, 1)).astype(np.float32))
+    td = TensorDict(
+        {
+            "state": state,
+            "next": {
+                "state": next_state,
+                "reward": reward,
+                "terminated": torch.from_numpy(terminated)[:, None],
+                "truncated": torch.from_numpy(truncated)[:, None],
+                "done": torch.from_numpy(terminated | truncated)[:, None],
+            },
+        },
+        batch_size=[T],
+    )
+    with torch.no_grad():
+        gae(td)
+        values = agent.critic(state).squeeze(-1).numpy()
+        next_values = agent.critic(next_state).squeeze(-1).numpy()
+    adv, target = gae_reference(
+        reward.squeeze(-1).numpy(), values, next_values, terminated, terminated | truncated, cfg.ppo.gamma, lmbda
+    )
+    np.testing.assert_allclose(td["advantage"].squeeze(-1).numpy(), adv, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(td["value_target"].squeeze(-1).numpy(), target, rtol=1e-4, atol=1e-4)
