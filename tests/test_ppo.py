@@ -1,0 +1,59 @@
+"""PPO on TorchRL with real collector workers: the scheduled σ reaches the workers, pixels stay in them,
+and policy files are checked on load."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from edgedrive.compose import compose_params
+from edgedrive.config import from_dict
+from edgedrive.ppo import build_agent, load_policy, make_collector
+from edgedrive.stage import StageError
+from edgedrive.vae import VAE, save_vae
+
+
+@pytest.fixture()
+def smoke_cfg(tmp_path):
+    cfg = from_dict(compose_params(["experiment=smoke"]))
+    vae_path = tmp_path / "vae.pt"
+    save_vae(vae_path, VAE())
+    return dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, vae=str(vae_path)))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_scheduled_sigma_reaches_the_workers(smoke_cfg, workers):
+    cfg = dataclasses.replace(smoke_cfg, ppo=dataclasses.replace(smoke_cfg.ppo, num_workers=workers, frames_per_batch=64))
+    torch.manual_seed(0)
+    agent = build_agent(cfg.ppo, latent_dim=95)
+    collector = make_collector(cfg, agent.policy, frames=64 * 3)
+    try:
+        batches = iter(collector)
+        first = next(batches)
+        assert torch.allclose(first["scale"], torch.full_like(first["scale"], 0.4))
+        assert first["state"].shape[-1] == 100 and "pixels" not in first.keys()
+        assert first["next", "state"].shape[-1] == 100 and "pixels" not in first["next"].keys()
+        agent.scale.set(0.25)
+        collector.update_policy_weights_()
+        second = next(batches)
+        assert torch.allclose(second["scale"], torch.full_like(second["scale"], 0.25))
+        # the sampled actions spread like the scheduled σ around the actor's mean
+        spread = (second["action"] - second["loc"]).std()
+        assert 0.15 < float(spread) < 0.35
+    finally:
+        collector.shutdown()
+
+
+def test_load_policy_refuses_missing_and_foreign_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load_policy(tmp_path / "nope.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a torch file")
+    with pytest.raises(StageError, match="garbage.pt"):
+        load_policy(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"format": "something-else"}, foreign)
+    with pytest.raises(StageError, match="not an edgedrive policy"):
+        load_policy(foreign)
