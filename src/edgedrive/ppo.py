@@ -84,7 +84,10 @@ def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_
     vae = load_vae(vae_path)
     gym_env = DriveEnv(env_cfg, training=True)
     base = GymWrapper(gym_env)
-    base.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS)))
+    # DriveEnv reports these as np.float64; declare them so (the reader's default spec is float32).
+    base.set_info_dict_reader(
+        default_info_dict_reader(list(INFO_KEYS), spec=[Unbounded((), dtype=torch.float64) for _ in INFO_KEYS])
+    )
     env = TransformedEnv(
         base,
         Compose(

@@ -14,6 +14,7 @@ mode, an episode starts at the route's start.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -142,11 +143,9 @@ class DriveEnv(gym.Env):
         if terminated or truncated:
             finished = outcome == "route_complete"
             restart = self.training and self.cfg.restart_from_checkpoint and not finished
-            self._resume_at_m = (
-                min(last_checkpoint(self.route_distance, self.cfg.checkpoint_every_m), self.cfg.route_length_m)
-                if restart
-                else 0.0
-            )
+            # A failure on the very step that reaches the finish restarts at the last checkpoint before it.
+            below_finish = min(self.route_distance, math.nextafter(self.cfg.route_length_m, 0.0))
+            self._resume_at_m = last_checkpoint(below_finish, self.cfg.checkpoint_every_m) if restart else 0.0
         self.episode_reward += reward
         return self._observe(pose), float(reward), terminated, truncated, self._info(pose, outcome)
 

@@ -3,7 +3,7 @@ the ego car and the traffic placed where the route says, and a physics-only step
 
 ``racetrack-v1`` is kept over highway and lane-keeping scenarios because it is the one with what the
 thesis's town route has: straights and curves of several radii (15 m to 25 m), other vehicles on the
-same lanes, lane markings, and a closed loop long enough (about 380 m) that a 500 m route covers every
+same lanes, lane markings, and a closed loop (348 m along the inner lane) that a 500 m route covers every
 curve at least once.
 """
 
