@@ -55,5 +55,5 @@ def test_load_policy_refuses_missing_and_foreign_files(tmp_path):
         load_policy(garbage)
     foreign = tmp_path / "foreign.pt"
     torch.save({"format": "something-else"}, foreign)
-    with pytest.raises(StageError, match="not an edgedrive policy"):
+    with pytest.raises(StageError, match="expected .edgedrive.policy"):
         load_policy(foreign)

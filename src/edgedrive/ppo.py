@@ -38,9 +38,9 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from edgedrive import atomic, tracking
 from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks, state_dim
 from edgedrive.config import Config, EnvConfig, PpoConfig
+from edgedrive.model_files import load_checkpoint
 from edgedrive.rl_math import sigma_schedule
 from edgedrive.sim.env import DriveEnv
-from edgedrive.stage import StageError
 from edgedrive.vae import MeanEncoder, load_vae
 
 log = logging.getLogger(__name__)
@@ -209,16 +209,7 @@ def save_policy(path: Path, agent: Agent, cfg: Config, latent_dim: int, extra: d
 
 def load_policy(path: str | Path) -> dict:
     """The policy file written by train_ppo (weights + what is needed to rebuild the networks)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"policy file not found: {path} (run the train_ppo stage)")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise StageError(f"policy file unreadable: {path}: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
-        raise StageError(f"not an edgedrive policy file: {path}")
-    return data
+    return load_checkpoint(path, POLICY_FORMAT, "policy file", "train_ppo")
 
 
 # ---- training ----------------------------------------------------------------------------------

@@ -12,9 +12,7 @@ import csv
 import dataclasses
 import io
 import logging
-import pickle
 import time
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ from torch import nn
 
 from edgedrive import atomic
 from edgedrive.config import Config
+from edgedrive.model_files import load_checkpoint
 from edgedrive.stage import StageError
 
 log = logging.getLogger(__name__)
@@ -175,16 +174,7 @@ def save_vae(path: str | Path, model: VAE, cfg_dict: dict[str, Any] | None = Non
 
 def load_vae(path: str | Path) -> VAE:
     """The VAE of a checkpoint written by :func:`save_vae`, in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"VAE checkpoint not found: {path} (run the train_vae stage)")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise StageError(f"VAE checkpoint unreadable: {path}: {exc}") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
-        found = checkpoint.get("format") if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise StageError(f"VAE checkpoint {path}: format {found!r}, expected {FORMAT!r}")
+    checkpoint = load_checkpoint(path, FORMAT, "VAE checkpoint", "train_vae")
     try:
         height, width, _ = checkpoint["image_shape"]
         model = VAE(
