@@ -1,0 +1,1 @@
+"""What runs on the Pi: numpy, onnxruntime and the standard library only."""
