@@ -274,9 +274,10 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
     remaining = p.total_frames - state["frames"]
     import mlflow
 
-    torch.set_num_threads(2)
     if remaining > 0:
         collector = make_collector(cfg, agent.policy, remaining)
+        # after the collector: with one worker its env is built in this process and sets 1 thread
+        torch.set_num_threads(2)
         t_last = time.perf_counter()
         try:
             with _Stop():
