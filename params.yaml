@@ -78,6 +78,44 @@ ppo:
   checkpoint_every_iterations: 5
   eval_episodes: 3
   seed: 0
+export:
+  opset: 17
+  parity_frames: 64
+  parity_atol: 1.0e-05
+dataset:
+  episodes: 10
+  sigma: 0.2
+  seed: 1234
+quantize:
+  calibration_frames: 512
+  per_channel: true
+  calibrate_method: MinMax
+  seed: 0
+edge:
+  runtime: rootfs
+  host: 127.0.0.1
+  port: 0
+  qemu_cpu: cortex-a72
+  debian_suite: bookworm
+  connect_timeout_s: 120.0
+  reply_timeout_s: 30.0
+  threads: 1
+  latency_repeats: 3
+pil:
+  precision: int8
+  mode: lockstep
+  episodes: 10
+  deterministic: false
+  sigma: 0.2
+  seed: 1234
+  realtime_hz: 5.0
+gates:
+  int8_rmse_max: 0.005
+  emulated_inference_ms_max: 200.0
+  loop_latency_ms_max: 400.0
+  comm_ms_max: 1.0
+  distance_ratio_min: 0.98
+  runs: 3
 tracking:
   tracking_uri: sqlite:///mlflow.db
   experiment: edgedrive
@@ -89,4 +127,8 @@ paths:
   metrics: metrics
   plots: plots
   reports: reports
+  onnx: models/onnx
+  dataset: data/eval
+  edge_eval: reports/edge_eval
+  pil: reports/pil
 experiment_name: default

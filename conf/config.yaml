@@ -5,6 +5,12 @@ defaults:
   - collect: explore
   - vae: thesis
   - ppo: thesis
+  - export: onnx
+  - dataset: thesis
+  - quantize: ptq
+  - edge: emulated_pi
+  - pil: int8_lockstep
+  - gates: default
   - tracking: local
   - paths: default
   - _self_

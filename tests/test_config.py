@@ -22,6 +22,12 @@ GROUPS = {
     "collect": C.CollectConfig,
     "vae": C.VaeConfig,
     "ppo": C.PpoConfig,
+    "export": C.ExportConfig,
+    "dataset": C.DatasetConfig,
+    "quantize": C.QuantizeConfig,
+    "edge": C.EdgeConfig,
+    "pil": C.PilConfig,
+    "gates": C.GatesConfig,
     "tracking": C.TrackingConfig,
     "paths": C.PathsConfig,
 }
@@ -81,6 +87,9 @@ def test_smoke_differs_only_in_size():
         ("env.min_speed_kmh", 40.0, "env.min_speed_kmh"),
         ("ppo.frames_per_batch", 100, "ppo.frames_per_batch"),
         ("collect.no_such_key", 1, "no_such_key"),
+        ("edge.runtime", "docker", "edge.runtime"),
+        ("pil.mode", "async", "pil.mode"),
+        ("gates.runs", 2, "gates.runs"),
     ],
 )
 def test_invalid_value_is_refused_naming_the_key(key, value, message):

@@ -19,3 +19,11 @@ ppo:
   critic_hidden: [64, 64]
   checkpoint_every_iterations: 1
   eval_episodes: 1
+export:
+  parity_frames: 16
+dataset:
+  episodes: 2
+quantize:
+  calibration_frames: 64
+pil:
+  episodes: 1

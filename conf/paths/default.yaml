@@ -1,2 +1,11 @@
-{frames: data/frames, vae: models/vae.pt, policy: models/policy.pt, ppo_checkpoint: checkpoints/ppo,
-  metrics: metrics, plots: plots, reports: reports}
+frames: data/frames
+vae: models/vae.pt
+policy: models/policy.pt
+ppo_checkpoint: checkpoints/ppo
+metrics: metrics
+plots: plots
+reports: reports
+onnx: models/onnx
+dataset: data/eval
+edge_eval: reports/edge_eval
+pil: reports/pil

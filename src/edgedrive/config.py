@@ -181,6 +181,106 @@ class PpoConfig:
 
 
 @dataclass
+class ExportConfig:
+    """torch → ONNX fp32 of the encoder (mean path) and the actor (state building + action mean)."""
+
+    opset: int
+    """ONNX opset."""
+    parity_frames: int
+    """Real frames from collect used for the torch-vs-ONNX parity check."""
+    parity_atol: float
+    """Largest allowed |torch − onnxruntime| on any output."""
+
+
+@dataclass
+class DatasetConfig:
+    """The fp32 agent's evaluation episodes on the host (thesis Table 5.6) and their frames."""
+
+    episodes: int
+    """Episodes, each from the route's start."""
+    sigma: float
+    """Exploration std of the sampled action (the thesis's evaluation σ)."""
+    seed: int
+    """Seed of the environment and of the sampling noise (recorded in the dataset)."""
+
+
+@dataclass
+class QuantizeConfig:
+    """Post-training quantization with onnxruntime's tooling."""
+
+    calibration_frames: int
+    """Frames from collect (never the evaluation dataset) that calibrate INT8 activations."""
+    per_channel: bool
+    """Per-channel weight scales (QDQ)."""
+    calibrate_method: str
+    """MinMax, Entropy or Percentile."""
+    seed: int
+    """Seed of the calibration frame choice."""
+
+
+@dataclass
+class EdgeConfig:
+    """The edge node: the emulated Pi (arm64 root filesystem under qemu-user) or a real Pi."""
+
+    runtime: str
+    """rootfs (chroot via binfmt_misc), proot (rootless fallback), host (no emulation) or remote (a real Pi)."""
+    host: str
+    """Edge host for runtime=remote (the emulator and host runtimes listen on 127.0.0.1)."""
+    port: int
+    """TCP port; 0 picks a free one."""
+    qemu_cpu: str
+    """CPU model qemu emulates (the Pi 4's Cortex-A72)."""
+    debian_suite: str
+    """Debian release of the emulated Pi's root filesystem."""
+    connect_timeout_s: float
+    """How long the client waits for the edge node to accept (and to start, when we start it)."""
+    reply_timeout_s: float
+    """How long the client waits for one reply before declaring the edge node dead."""
+    threads: int
+    """onnxruntime intra-op threads on the edge."""
+    latency_repeats: int
+    """Passes over the dataset per precision in edge_eval; latencies are reported as medians over them."""
+
+
+@dataclass
+class PilConfig:
+    """The processor-in-the-loop closed loop."""
+
+    precision: str
+    """fp32, fp16 or int8: which models the edge node runs."""
+    mode: str
+    """lockstep (wait for every action) or realtime (tick at realtime_hz, hold the last action when late)."""
+    episodes: int
+    """Closed-loop episodes, each from the route's start."""
+    deterministic: bool
+    """Edge returns the action mean instead of sampling with sigma."""
+    sigma: float
+    """Exploration std the edge samples with."""
+    seed: int
+    """Seed of the environment and of the edge's sampling."""
+    realtime_hz: float
+    """Policy rate of realtime mode (the deadline per step is 1/realtime_hz)."""
+
+
+@dataclass
+class GatesConfig:
+    """Thresholds a model version must meet; each value's margin is explained in conf/gates/*.yaml."""
+
+    int8_rmse_max: float
+    """INT8 action-mean RMSE against fp32 over the evaluation dataset."""
+    emulated_inference_ms_max: float
+    """Median INT8 encoder+actor time per frame on the emulated Pi (emulated, not Pi time)."""
+    loop_latency_ms_max: float
+    """Median PIL loop latency per step."""
+    comm_ms_max: float
+    """Median communication time per step (round trip − edge compute)."""
+    distance_ratio_min: float
+    """PIL distance / host distance."""
+    runs: int
+    """Repeated measurements behind every latency median (>= 3)."""
+
+
+@dataclass
 class TrackingConfig:
     """MLflow. MLFLOW_TRACKING_URI in the environment overrides tracking_uri."""
 
@@ -201,6 +301,10 @@ class PathsConfig:
     metrics: str
     plots: str
     reports: str
+    onnx: str
+    dataset: str
+    edge_eval: str
+    pil: str
 
 
 @dataclass
@@ -211,6 +315,12 @@ class Config:
     collect: CollectConfig
     vae: VaeConfig
     ppo: PpoConfig
+    export: ExportConfig
+    dataset: DatasetConfig
+    quantize: QuantizeConfig
+    edge: EdgeConfig
+    pil: PilConfig
+    gates: GatesConfig
     tracking: TrackingConfig
     paths: PathsConfig
     experiment_name: str
@@ -248,6 +358,24 @@ def _positive(cfg: Config) -> dict[str, float]:
         "ppo.sigma_decay_every_episodes": cfg.ppo.sigma_decay_every_episodes,
         "ppo.latent_clip": cfg.ppo.latent_clip,
         "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
+        "export.opset": cfg.export.opset,
+        "export.parity_frames": cfg.export.parity_frames,
+        "export.parity_atol": cfg.export.parity_atol,
+        "dataset.episodes": cfg.dataset.episodes,
+        "dataset.sigma": cfg.dataset.sigma,
+        "quantize.calibration_frames": cfg.quantize.calibration_frames,
+        "edge.connect_timeout_s": cfg.edge.connect_timeout_s,
+        "edge.reply_timeout_s": cfg.edge.reply_timeout_s,
+        "edge.threads": cfg.edge.threads,
+        "edge.latency_repeats": cfg.edge.latency_repeats,
+        "pil.episodes": cfg.pil.episodes,
+        "pil.sigma": cfg.pil.sigma,
+        "pil.realtime_hz": cfg.pil.realtime_hz,
+        "gates.int8_rmse_max": cfg.gates.int8_rmse_max,
+        "gates.emulated_inference_ms_max": cfg.gates.emulated_inference_ms_max,
+        "gates.loop_latency_ms_max": cfg.gates.loop_latency_ms_max,
+        "gates.comm_ms_max": cfg.gates.comm_ms_max,
+        "gates.distance_ratio_min": cfg.gates.distance_ratio_min,
     }
 
 
@@ -281,6 +409,19 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {cfg.vae.val_fraction}")
     if cfg.vae.kl_weight < 0:
         raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
+    choices = {
+        "quantize.calibrate_method": (cfg.quantize.calibrate_method, ("MinMax", "Entropy", "Percentile")),
+        "edge.runtime": (cfg.edge.runtime, ("rootfs", "proot", "host", "remote")),
+        "pil.precision": (cfg.pil.precision, ("fp32", "fp16", "int8")),
+        "pil.mode": (cfg.pil.mode, ("lockstep", "realtime")),
+    }
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
+    if not 0 <= cfg.edge.port < 65536:
+        raise ConfigError(f"edge.port must lie in [0, 65535], got {cfg.edge.port}")
+    if cfg.gates.runs < 3:
+        raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
     p = cfg.ppo
     if not 0 < p.gamma <= 1:
         raise ConfigError(f"ppo.gamma must lie in (0, 1], got {p.gamma}")

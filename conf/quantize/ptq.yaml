@@ -1,0 +1,4 @@
+calibration_frames: 512
+per_channel: true
+calibrate_method: MinMax
+seed: 0
