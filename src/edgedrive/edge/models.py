@@ -1,0 +1,179 @@
+"""The edge node's policy: the encoder and actor ONNX models, verified by hash, run with onnxruntime.
+
+Imports only numpy, onnxruntime and the standard library (this package is installed alone into the
+arm64 image). Each file is read once, its bytes are hashed and compared with the expected sha256, and
+only then is a session created from those same bytes, so what runs is exactly what was checked.
+
+Contract: ``encoder.onnx`` maps "pixels" uint8 [N,H,W,3] to "latent" float32 [N,L]; ``actor.onnx``
+maps "latent" float32 [N,L] and "nav" float32 [N,K] to "mean" float32 [N,2]. N is dynamic; H, W, L
+and K are read from the models.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+ACTION_DIM = 2
+_CHUNK = 1 << 20
+
+
+class ModelIntegrityError(Exception):
+    """A model file whose sha256 is not the expected one."""
+
+
+class ModelContractError(ValueError):
+    """A model whose inputs or outputs do not honour the encoder/actor contract."""
+
+
+class NonFiniteOutput(RuntimeError):
+    """The models produced NaN or infinity (the server answers with an INTERNAL error)."""
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _read_verified(path: str | os.PathLike, expected_sha256: str, what: str) -> tuple[bytes, str]:
+    data = Path(path).read_bytes()  # FileNotFoundError names the path
+    actual = hashlib.sha256(data).hexdigest()
+    expected = str(expected_sha256).strip().lower()
+    if actual != expected:
+        raise ModelIntegrityError(f"{what} model {path}: sha256 {actual} does not match the expected {expected}")
+    return data, actual
+
+
+def _session(data: bytes, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.log_severity_level = 3  # warnings from graph optimisation are not ours to show
+    return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def _io(items: list, name: str, what: str, path: str | os.PathLike):
+    for item in items:
+        if item.name == name:
+            return item
+    raise ModelContractError(f"{what} model {path}: no {name!r} (has {[i.name for i in items]})")
+
+
+def _fixed_dims(arg, rank: int, what: str, path: str | os.PathLike) -> tuple[int, ...]:
+    """The non-batch dims of ``arg`` (which must have ``rank`` dims, all but the first fixed integers)."""
+    shape = list(arg.shape)
+    if len(shape) != rank or not all(isinstance(d, int) and d > 0 for d in shape[1:]):
+        raise ModelContractError(f"{what} model {path}: {arg.name!r} has shape {shape}, expected [N] + "
+                                 f"{rank - 1} fixed dims")
+    return tuple(shape[1:])
+
+
+def _expect_type(arg, onnx_type: str, what: str, path: str | os.PathLike) -> None:
+    if arg.type != onnx_type:
+        raise ModelContractError(f"{what} model {path}: {arg.name!r} is {arg.type}, expected {onnx_type}")
+
+
+@dataclass(frozen=True)
+class EdgePolicy:
+    """Encoder + actor sessions and the shapes read from them."""
+
+    encoder: ort.InferenceSession
+    actor: ort.InferenceSession
+    image_shape: tuple[int, int, int]
+    latent_dim: int
+    nav_dim: int
+    encoder_sha256: str
+    actor_sha256: str
+
+    def encode(self, pixels: np.ndarray) -> np.ndarray:
+        """Latents float32 [N,L] of uint8 images [N,H,W,3]."""
+        pixels = np.asarray(pixels)
+        if pixels.dtype != np.uint8 or pixels.shape[1:] != self.image_shape:
+            raise ValueError(f"pixels must be uint8 [N,{','.join(map(str, self.image_shape))}], "
+                             f"got {pixels.dtype} {list(pixels.shape)}")
+        (latent,) = self.encoder.run(["latent"], {"pixels": pixels})
+        return latent
+
+    def actor_means(self, latent: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        """Action means float32 [N,2] of latents [N,L] and nav [N,K]; raises NonFiniteOutput."""
+        latent = np.asarray(latent, dtype=np.float32)
+        nav = np.asarray(nav, dtype=np.float32)
+        if nav.ndim != 2 or nav.shape != (latent.shape[0], self.nav_dim):
+            raise ValueError(f"nav must be float32 [{latent.shape[0]},{self.nav_dim}], got {list(nav.shape)}")
+        (mean,) = self.actor.run(["mean"], {"latent": latent, "nav": nav})
+        mean = np.asarray(mean, dtype=np.float32)
+        if mean.shape != (latent.shape[0], ACTION_DIM):
+            raise ModelContractError(f"actor returned mean of shape {list(mean.shape)}, expected "
+                                     f"[{latent.shape[0]},{ACTION_DIM}]")
+        if not np.isfinite(mean).all():
+            raise NonFiniteOutput(f"actor returned a non-finite mean {mean.tolist()}")
+        return mean
+
+    def means(self, pixels: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        """Action means float32 [N,2] of images uint8 [N,H,W,3] and nav float32 [N,K]."""
+        latent = self.encode(pixels)
+        if not np.isfinite(latent).all():
+            raise NonFiniteOutput("encoder returned a non-finite latent")
+        return self.actor_means(latent, nav)
+
+    def act(self, pixels: np.ndarray, nav: np.ndarray, rng: np.random.Generator, sigma: float,
+            deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(action, mean) for one observation: the mean, or the mean plus sigma-scaled Gaussian noise
+        (as the training-side evaluation samples it); the rng is not used when deterministic."""
+        mean = self.means(np.asarray(pixels)[None], np.asarray(nav, dtype=np.float32)[None])[0]
+        if deterministic:
+            return mean.copy(), mean
+        action = mean + sigma * rng.standard_normal(ACTION_DIM).astype(np.float32)
+        if not np.isfinite(action).all():
+            raise NonFiniteOutput(f"sampled action {action.tolist()} is not finite (sigma {sigma})")
+        return action.astype(np.float32, copy=False), mean
+
+
+def load_policy_pair(encoder_path: str | os.PathLike, encoder_sha256: str, actor_path: str | os.PathLike,
+                     actor_sha256: str, threads: int = 1) -> EdgePolicy:
+    """Verify both files' sha256 (ModelIntegrityError names the file), then build the sessions and check
+    the contract (ModelContractError)."""
+    if int(threads) < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    # Both hashes are checked before any session exists: an unverified file is never parsed.
+    encoder_bytes, encoder_hash = _read_verified(encoder_path, encoder_sha256, "encoder")
+    actor_bytes, actor_hash = _read_verified(actor_path, actor_sha256, "actor")
+    encoder = _session(encoder_bytes, int(threads))
+    actor = _session(actor_bytes, int(threads))
+
+    pixels = _io(encoder.get_inputs(), "pixels", "encoder", encoder_path)
+    _expect_type(pixels, "tensor(uint8)", "encoder", encoder_path)
+    image_shape = _fixed_dims(pixels, 4, "encoder", encoder_path)
+    if image_shape[2] != 3:
+        raise ModelContractError(f"encoder model {encoder_path}: pixels shape {list(pixels.shape)} is not "
+                                 "[N,H,W,3]")
+    latent_out = _io(encoder.get_outputs(), "latent", "encoder", encoder_path)
+    _expect_type(latent_out, "tensor(float)", "encoder", encoder_path)
+
+    latent_in = _io(actor.get_inputs(), "latent", "actor", actor_path)
+    nav = _io(actor.get_inputs(), "nav", "actor", actor_path)
+    _expect_type(latent_in, "tensor(float)", "actor", actor_path)
+    _expect_type(nav, "tensor(float)", "actor", actor_path)
+    (latent_dim,) = _fixed_dims(latent_in, 2, "actor", actor_path)
+    (nav_dim,) = _fixed_dims(nav, 2, "actor", actor_path)
+    encoder_latent = list(latent_out.shape)[1:]
+    if len(encoder_latent) != 1 or (isinstance(encoder_latent[0], int) and encoder_latent[0] != latent_dim):
+        raise ModelContractError(f"encoder latent shape {list(latent_out.shape)} does not feed the actor's "
+                                 f"latent input {list(latent_in.shape)}")
+    mean = _io(actor.get_outputs(), "mean", "actor", actor_path)
+    _expect_type(mean, "tensor(float)", "actor", actor_path)
+    if len(mean.shape) != 2 or (isinstance(mean.shape[1], int) and mean.shape[1] != ACTION_DIM):
+        raise ModelContractError(f"actor model {actor_path}: mean has shape {list(mean.shape)}, expected "
+                                 f"[N,{ACTION_DIM}]")
+    return EdgePolicy(encoder, actor, image_shape, latent_dim, nav_dim, encoder_hash, actor_hash)
+
