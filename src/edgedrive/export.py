@@ -1,0 +1,193 @@
+"""The ``export`` stage: the VAE's mean encoder and the PPO actor → an fp32 ONNX bundle, checked against
+torch on real frames.
+
+Both graphs carry their own preprocessing, so the edge node needs nothing but the two files (see
+:mod:`edgedrive.bundle` for the contract): the encoder takes uint8 pixels and does /255 and NHWC→NCHW;
+the actor takes the latent and the raw nav features and does the latent clip, the nav scaling and the
+concatenation (:class:`~edgedrive.agent.StateBuilder`) before the Tanh MLP
+(:class:`~edgedrive.agent.ActorMean`). The batch dimension is dynamic.
+
+torch's default (dynamo) exporter needs onnxscript, which we do not install; the TorchScript exporter
+(``dynamo=False``) handles these plain conv/linear graphs exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from edgedrive import atomic, bundle
+from edgedrive.agent import NAV_DIM, ActorMean, StateBuilder, state_dim
+from edgedrive.config import Config
+from edgedrive.ppo import load_policy
+from edgedrive.shards import sha256_file
+from edgedrive.stage import StageError
+from edgedrive.vae import VAE, MeanEncoder, load_vae
+
+log = logging.getLogger(__name__)
+
+
+class EdgeActor(nn.Module):
+    """(latent, nav) → action mean: the state building and the actor MLP in one graph."""
+
+    def __init__(self, builder: StateBuilder, actor: ActorMean) -> None:
+        super().__init__()
+        self.builder, self.actor = builder, actor
+
+    def forward(self, latent: torch.Tensor, nav: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.builder(latent, nav))
+
+
+def edge_actor(policy: dict[str, Any]) -> EdgeActor:
+    """The exportable actor of a policy file (as written by :func:`edgedrive.ppo.save_policy`)."""
+    try:
+        actor = ActorMean(state_dim(int(policy["latent_dim"])), [int(w) for w in policy["actor_hidden"]])
+        actor.load_state_dict(policy["actor"])
+        builder = StateBuilder(float(policy["latent_clip"]), [float(s) for s in policy["nav_scale"]])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise StageError(f"policy file does not hold a valid actor: {exc}") from None
+    return EdgeActor(builder, actor).eval()
+
+
+def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], output: str, opset: int) -> None:
+    dynamic = {name: {0: "N"} for name in [*inputs, output]}
+    with warnings.catch_warnings():
+        # the TorchScript exporter is deprecated in favour of dynamo, which needs onnxscript (see module doc)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            input_names=inputs,
+            output_names=[output],
+            dynamic_axes=dynamic,
+            opset_version=opset,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+    onnx.checker.check_model(str(path))
+
+
+def export_encoder(vae: VAE, path: Path, opset: int) -> None:
+    """The mean encoder: uint8 "pixels" [N, H, W, 3] → float32 "latent" [N, latent_dim]."""
+    example = torch.zeros((2, vae.height, vae.width, 3), dtype=torch.uint8)
+    _export(MeanEncoder(vae.encoder).eval(), (example,), path, [bundle.ENCODER_INPUT], bundle.ENCODER_OUTPUT, opset)
+
+
+def export_actor(actor: EdgeActor, latent_dim: int, path: Path, opset: int) -> None:
+    """The actor: float32 "latent" [N, latent_dim], "nav" [N, 5] → float32 "mean" [N, 2]."""
+    example = (torch.zeros(2, latent_dim), torch.zeros(2, NAV_DIM))
+    _export(actor, example, path, list(bundle.ACTOR_INPUTS), bundle.ACTOR_OUTPUT, opset)
+
+
+def ort_session(path: str | Path, threads: int = 1) -> ort.InferenceSession:
+    """An onnxruntime CPU session with a fixed thread count (the machine is shared; figures stay stable)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3  # warnings about unused initialisers etc. are not ours to act on
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def run_bundle(
+    directory: str | Path, frames: np.ndarray, nav: np.ndarray, batch: int = 64, threads: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """(latents, action means) of a bundle's two models on frames + nav, in batches."""
+    directory = Path(directory)
+    encoder = ort_session(directory / bundle.ENCODER_FILE, threads)
+    actor = ort_session(directory / bundle.ACTOR_FILE, threads)
+    latents, means = [], []
+    for start in range(0, len(frames), batch):
+        latent = encoder.run(None, {bundle.ENCODER_INPUT: frames[start : start + batch]})[0]
+        feeds = {bundle.ACTOR_INPUTS[0]: latent, bundle.ACTOR_INPUTS[1]: nav[start : start + batch]}
+        latents.append(latent)
+        means.append(actor.run(None, feeds)[0])
+    return np.concatenate(latents), np.concatenate(means)
+
+
+def evenly_spaced(n: int, count: int) -> np.ndarray:
+    """``count`` indices spread over ``range(n)`` (all of them when n <= count): parity frames from the
+    whole collect run, not only its first episode."""
+    if n <= count:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, count).round().astype(np.int64))
+
+
+@torch.no_grad()
+def parity(
+    directory: Path, vae: VAE, actor: EdgeActor, frames: np.ndarray, nav: np.ndarray
+) -> dict[str, float]:
+    """Largest |torch − onnxruntime| of the latent, of the actor alone (same inputs) and end to end."""
+    latent_t = MeanEncoder(vae.encoder).eval()(torch.from_numpy(frames))
+    mean_t = actor(latent_t, torch.from_numpy(nav))
+    latent_o, mean_o = run_bundle(directory, frames, nav)
+    actor_o = ort_session(directory / bundle.ACTOR_FILE).run(
+        None, {bundle.ACTOR_INPUTS[0]: latent_t.numpy(), bundle.ACTOR_INPUTS[1]: nav}
+    )[0]
+    return {
+        "parity_latent_max_abs": float(np.abs(latent_o - latent_t.numpy()).max()),
+        "parity_actor_max_abs": float(np.abs(actor_o - mean_t.numpy()).max()),
+        "parity_mean_max_abs": float(np.abs(mean_o - mean_t.numpy()).max()),
+    }
+
+
+def export_stage(cfg: Config) -> None:
+    """The DVC stage: models/vae.pt + models/policy.pt → the fp32 bundle, parity-checked, and its metrics."""
+    import mlflow
+
+    from edgedrive import shards, tracking
+
+    vae = load_vae(cfg.paths.vae)
+    policy = load_policy(cfg.paths.policy)
+    if int(policy.get("latent_dim", -1)) != vae.latent_dim:
+        raise StageError(
+            f"policy {cfg.paths.policy} expects latent_dim {policy.get('latent_dim')}, the VAE {cfg.paths.vae} "
+            f"has {vae.latent_dim} (re-run train_ppo)"
+        )
+    actor = edge_actor(policy)
+    frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
+    image_shape = [vae.height, vae.width, 3]
+    if list(frames.shape[1:]) != image_shape:
+        raise StageError(f"frames in {cfg.paths.frames} are {frames.shape[1:]}, the VAE expects {image_shape}")
+    index = evenly_spaced(len(frames), cfg.export.parity_frames)
+    frames, nav = frames[index], nav[index].astype(np.float32)
+    source = {"vae_sha256": sha256_file(Path(cfg.paths.vae)), "policy_sha256": sha256_file(Path(cfg.paths.policy))}
+
+    out = bundle.bundle_dir(cfg.paths.onnx, "fp32")
+    metrics_json = Path(cfg.paths.metrics) / "export.json"
+    with tracking.stage_run("export", cfg):
+        with atomic.directory(out) as tmp:  # renamed into place only after the parity check passed
+            export_encoder(vae, tmp / bundle.ENCODER_FILE, cfg.export.opset)
+            export_actor(actor, vae.latent_dim, tmp / bundle.ACTOR_FILE, cfg.export.opset)
+            diffs = parity(tmp, vae, actor, frames, nav)
+            log.info("parity on %d real frames: %s", len(frames), ", ".join(f"{k} {v:.3g}" for k, v in diffs.items()))
+            failed = [f"{k} = {v:.3g}" for k, v in diffs.items() if not v <= cfg.export.parity_atol]  # NaN fails
+            if failed:
+                raise StageError(
+                    f"ONNX parity check failed: {', '.join(failed)} > export.parity_atol "
+                    f"{cfg.export.parity_atol:g} on {len(frames)} frames from {cfg.paths.frames}"
+                )
+            manifest = bundle.write_manifest(
+                tmp, "fp32", vae.latent_dim, image_shape, float(policy["eval_sigma"]), source
+            )
+        metrics = {
+            **diffs,
+            "parity_frames": len(frames),
+            "parity_atol": cfg.export.parity_atol,
+            "opset": cfg.export.opset,
+            "encoder_bytes": manifest["files"][bundle.ENCODER_FILE]["bytes"],
+            "actor_bytes": manifest["files"][bundle.ACTOR_FILE]["bytes"],
+        }
+        atomic.write_json(metrics_json, metrics)
+        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        mlflow.log_artifact(str(metrics_json))
+        mlflow.log_artifact(str(out / bundle.MANIFEST_FILE), artifact_path="fp32")
+    log.info("fp32 bundle in %s: encoder %d B, actor %d B", out, metrics["encoder_bytes"], metrics["actor_bytes"])

@@ -1,0 +1,258 @@
+"""export and quantize for real on small models: torch-vs-onnxruntime parity on real frames, the bundle
+contract (names, dtypes, dynamic batch, manifest), tamper detection, static QDQ int8, fp16 storage, and
+calibration that only ever reads collect's frames."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from edgedrive import bundle, shards
+from edgedrive.compose import compose_params
+from edgedrive.config import Config, from_dict
+from edgedrive.export import export_stage, ort_session
+from edgedrive.ppo import build_agent, save_policy
+from edgedrive.quantize import quantize_stage
+from edgedrive.stage import StageError
+from edgedrive.vae import VAE, save_vae
+
+pytestmark = pytest.mark.slow  # real export and quantize stages (about 20 s in all)
+
+H, W, LATENT = 80, 160, 95
+N_FRAMES = 96
+
+
+def road_frames(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Semantic-looking frames (off-road, a road band that drifts, lane marks, vehicles, the ego) and
+    plausible nav features (speed m/s, throttle, steer, lane offset m, heading rad)."""
+    rng = np.random.default_rng(seed)
+    frames = np.empty((n, H, W, 3), np.uint8)
+    frames[:] = (30, 120, 30)
+    for i, f in enumerate(frames):
+        top = 20 + int(12 * np.sin(i / 7)) + int(rng.integers(-3, 4))
+        f[top : top + 36] = (90, 90, 90)
+        f[top + 17 : top + 19, (i % 12) :: 12] = (255, 255, 255)
+        for _ in range(int(rng.integers(0, 4))):
+            y, x = int(rng.integers(top, top + 28)), int(rng.integers(0, W - 20))
+            f[y : y + 8, x : x + 18] = (40, 60, 220)
+        f[top + 14 : top + 22, 40:58] = (200, 30, 30)
+    nav = np.column_stack(
+        [
+            rng.uniform(3, 10, n),
+            rng.uniform(-1, 1, n),
+            rng.uniform(-1, 1, n),
+            rng.uniform(-2.5, 2.5, n),
+            rng.uniform(-0.4, 0.4, n),
+        ]
+    ).astype(np.float32)
+    return frames, nav
+
+
+def small_vae() -> VAE:
+    torch.manual_seed(0)
+    vae = VAE(LATENT, H, W, channels=(8, 16, 16, 32), hidden=64).eval()
+    with torch.no_grad():  # spread the latents so that some exceed latent_clip and the Clip is exercised
+        vae.encoder.mu.weight.mul_(40.0)
+        vae.encoder.mu.bias.normal_(0.0, 2.0)
+    return vae
+
+
+@pytest.fixture(scope="module")
+def staged(tmp_path_factory) -> dict:
+    """Collect-like shards, a VAE and a policy file, then export_stage and quantize_stage, once."""
+    root = tmp_path_factory.mktemp("export_quantize")
+    cfg = from_dict(compose_params(["experiment=smoke"]))
+    paths = dataclasses.replace(
+        cfg.paths,
+        frames=str(root / "data" / "frames"),
+        vae=str(root / "models" / "vae.pt"),
+        policy=str(root / "models" / "policy.pt"),
+        onnx=str(root / "models" / "onnx"),
+        metrics=str(root / "metrics"),
+        dataset=str(root / "no-such-eval-dataset"),  # calibration must never look here
+    )
+    cfg = dataclasses.replace(cfg, paths=paths)
+    frames, nav = road_frames(N_FRAMES)
+    frames_dir = Path(paths.frames)
+    entries = [
+        shards.write_shard(frames_dir, i, frames[s : s + 32], nav[s : s + 32])
+        for i, s in enumerate(range(0, N_FRAMES, 32))
+    ]
+    shards.write_manifest(frames_dir, entries, {"source": "test"})
+    vae = small_vae()
+    save_vae(paths.vae, vae)
+    torch.manual_seed(1)
+    save_policy(Path(paths.policy), build_agent(cfg.ppo, LATENT), cfg, LATENT, {})
+
+    read_from: list[str] = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root / 'mlflow.db'}")
+        mp.chdir(root)  # MLflow's default artifact root is relative to the working directory
+        real_load = shards.load_frames
+        mp.setattr(shards, "load_frames", lambda d, **kw: (read_from.append(str(d)), real_load(d, **kw))[1])
+        export_stage(cfg)
+        quantize_stage(cfg)
+        runs = mlflow.search_runs(experiment_names=[cfg.tracking.experiment])
+    return {"cfg": cfg, "root": root, "frames": frames, "nav": nav, "vae": vae, "read_from": read_from, "runs": runs}
+
+
+def onnx_root(staged) -> Path:
+    return Path(staged["cfg"].paths.onnx)
+
+
+def test_export_parity_on_real_frames(staged):
+    cfg: Config = staged["cfg"]
+    metrics = json.loads((Path(cfg.paths.metrics) / "export.json").read_text())
+    assert metrics["parity_frames"] == cfg.export.parity_frames == 16
+    for key in ("parity_latent_max_abs", "parity_actor_max_abs", "parity_mean_max_abs"):
+        assert 0 <= metrics[key] <= 1e-5, key
+    # the frames did reach the clip: some latents lie beyond ±latent_clip
+    with torch.no_grad():
+        mu = staged["vae"].encoder(torch.from_numpy(staged["frames"][:16]))[0]
+    assert (mu.abs() > cfg.ppo.latent_clip).any()
+    fp32 = onnx_root(staged) / "fp32"
+    assert metrics["encoder_bytes"] == (fp32 / "encoder.onnx").stat().st_size
+    assert metrics["actor_bytes"] == (fp32 / "actor.onnx").stat().st_size
+    stages = set(staged["runs"]["tags.stage"])
+    assert {"export", "quantize"} <= stages
+
+
+@pytest.mark.parametrize("precision", bundle.PRECISIONS)
+def test_bundle_contract_names_dtypes_dynamic_batch(staged, precision):
+    directory = onnx_root(staged) / precision
+    assert sorted(p.name for p in directory.iterdir()) == ["actor.onnx", "encoder.onnx", "manifest.json"]
+    encoder, actor = ort_session(directory / "encoder.onnx"), ort_session(directory / "actor.onnx")
+    (pix,), (lat,) = encoder.get_inputs(), encoder.get_outputs()
+    assert (pix.name, pix.type, pix.shape[1:]) == ("pixels", "tensor(uint8)", [H, W, 3])
+    assert (lat.name, lat.type, lat.shape[1:]) == ("latent", "tensor(float)", [LATENT])
+    assert [(i.name, i.type, i.shape[1:]) for i in actor.get_inputs()] == [
+        ("latent", "tensor(float)", [LATENT]),
+        ("nav", "tensor(float)", [5]),
+    ]
+    (mean,) = actor.get_outputs()
+    assert (mean.name, mean.type, mean.shape[1:]) == ("mean", "tensor(float)", [2])
+    assert all(not isinstance(t.shape[0], int) for t in (pix, lat, mean, *actor.get_inputs()))  # dynamic N
+
+    frames, nav = staged["frames"], staged["nav"]
+    one = actor.run(None, {"latent": encoder.run(None, {"pixels": frames[:1]})[0], "nav": nav[:1]})[0]
+    latent3 = encoder.run(None, {"pixels": frames[:3]})[0]
+    three = actor.run(None, {"latent": latent3, "nav": nav[:3]})[0]
+    assert one.shape == (1, 2) and latent3.shape == (3, LATENT) and three.shape == (3, 2)
+    assert one.dtype == three.dtype == latent3.dtype == np.float32
+    assert np.all(np.abs(three) <= 1)
+    np.testing.assert_allclose(three[:1], one, atol=1e-4)  # a frame's action does not depend on the batch
+
+
+def test_manifests_match_files_and_sources(staged):
+    cfg: Config = staged["cfg"]
+    for precision in bundle.PRECISIONS:
+        directory = onnx_root(staged) / precision
+        manifest = bundle.verify_bundle(directory)
+        assert manifest == bundle.read_bundle(directory)
+        assert set(manifest) == {
+            "format", "precision", "files", "latent_dim", "image_shape", "nav_dim", "eval_sigma", "source"
+        }
+        assert manifest["format"] == "edgedrive.bundle/1" and manifest["precision"] == precision
+        assert (manifest["latent_dim"], manifest["image_shape"], manifest["nav_dim"]) == (LATENT, [H, W, 3], 5)
+        assert manifest["eval_sigma"] == pytest.approx(cfg.ppo.sigma_min)
+        for name in ("encoder.onnx", "actor.onnx"):
+            path = directory / name
+            assert manifest["files"][name] == {"sha256": shards.sha256_file(path), "bytes": path.stat().st_size}
+        assert manifest["source"] == {
+            "vae_sha256": shards.sha256_file(Path(cfg.paths.vae)),
+            "policy_sha256": shards.sha256_file(Path(cfg.paths.policy)),
+        }
+
+
+def test_verify_bundle_names_a_tampered_or_missing_file(staged, tmp_path):
+    copy = tmp_path / "int8"
+    shutil.copytree(onnx_root(staged) / "int8", copy)
+    original = (copy / "actor.onnx").read_bytes()
+    (copy / "actor.onnx").write_bytes(original[:-1] + bytes([original[-1] ^ 0xFF]))  # same size, one bit flipped
+    with pytest.raises(StageError, match="actor.onnx"):
+        bundle.verify_bundle(copy)
+    (copy / "actor.onnx").write_bytes(original)
+    bundle.verify_bundle(copy)
+    (copy / "encoder.onnx").unlink()
+    with pytest.raises(StageError, match="encoder.onnx"):
+        bundle.verify_bundle(copy)
+    (copy / "manifest.json").write_text("{not json")
+    with pytest.raises(StageError, match="manifest.json"):
+        bundle.read_bundle(copy)
+
+
+def test_sizes_shrink_with_precision_and_are_reported(staged):
+    sizes = {
+        p: {m: (onnx_root(staged) / p / f"{m}.onnx").stat().st_size for m in ("encoder", "actor")}
+        for p in bundle.PRECISIONS
+    }
+    assert sizes["int8"]["encoder"] < sizes["fp16"]["encoder"] < sizes["fp32"]["encoder"]
+    assert sizes["fp16"]["actor"] < sizes["fp32"]["actor"]
+    metrics = json.loads((Path(staged["cfg"].paths.metrics) / "quantize.json").read_text())
+    assert metrics["size_bytes"] == sizes
+    assert metrics["rmse_label"].startswith("calibration frames, host")
+    sanity = metrics["rmse_vs_fp32_calibration_frames_host"]
+    assert 0 < sanity["fp16"]["mean"] < 0.01 and 0 < sanity["int8"]["mean"] < 0.1, sanity
+    assert metrics["calibration_frames"] == 64
+
+
+@pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])
+def test_int8_is_static_qdq(staged, name):
+    model = onnx.load(str(onnx_root(staged) / "int8" / name))
+    ops = {n.op_type for n in model.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert not ops & {"ConvInteger", "MatMulInteger", "DynamicQuantizeLinear"}  # not quantize_dynamic
+    int8_weights = [t for t in model.graph.initializer if t.data_type == onnx.TensorProto.INT8 and len(t.dims) >= 2]
+    assert int8_weights
+
+
+@pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])
+def test_fp16_stores_half_floats_and_keeps_the_io(staged, name):
+    model = onnx.load(str(onnx_root(staged) / "fp16" / name))
+    weights = [t for t in model.graph.initializer if len(t.dims) >= 2]
+    assert weights and all(t.data_type == onnx.TensorProto.FLOAT16 for t in weights)
+    io = [(v.name, v.type.tensor_type.elem_type) for v in (*model.graph.input, *model.graph.output)]
+    f32, u8 = onnx.TensorProto.FLOAT, onnx.TensorProto.UINT8
+    if name == "encoder.onnx":
+        expected = [("pixels", u8), ("latent", f32)]
+    else:
+        expected = [("latent", f32), ("nav", f32), ("mean", f32)]
+    assert io == expected
+
+
+def test_calibration_reads_only_collect_frames(staged):
+    cfg: Config = staged["cfg"]
+    assert staged["read_from"] and set(staged["read_from"]) == {cfg.paths.frames}
+    assert not Path(cfg.paths.dataset).exists()
+
+
+def test_missing_policy_is_named(staged, tmp_path):
+    cfg: Config = staged["cfg"]
+    missing = tmp_path / "models" / "policy.pt"
+    paths = dataclasses.replace(cfg.paths, policy=str(missing), onnx=str(tmp_path / "onnx"))
+    broken = dataclasses.replace(cfg, paths=paths)
+    with pytest.raises(FileNotFoundError, match="policy.pt"):
+        export_stage(broken)
+    assert not (tmp_path / "onnx").exists()
+
+
+def test_parity_failure_names_the_figure_and_writes_no_bundle(staged, tmp_path, monkeypatch):
+    cfg: Config = staged["cfg"]
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    monkeypatch.chdir(tmp_path)
+    strict = dataclasses.replace(
+        cfg,
+        export=dataclasses.replace(cfg.export, parity_atol=1e-12),
+        paths=dataclasses.replace(cfg.paths, onnx=str(tmp_path / "onnx"), metrics=str(tmp_path / "metrics")),
+    )
+    with pytest.raises(StageError, match=r"parity_latent_max_abs = \d[\d.e-]*.*export\.parity_atol 1e-12"):
+        export_stage(strict)
+    assert not (tmp_path / "onnx" / "fp32").exists() and not (tmp_path / "metrics").exists()
