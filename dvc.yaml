@@ -58,6 +58,122 @@ stages:
       - ${paths.plots}/train_ppo/iterations.csv:
           cache: false
 
+  export:
+    cmd: python pipeline/export.py
+    deps:
+      - pipeline/export.py
+      - src/edgedrive/export.py
+      - src/edgedrive/bundle.py
+      - src/edgedrive/agent.py
+      - src/edgedrive/vae.py
+      - src/edgedrive/ppo.py
+      - ${paths.vae}
+      - ${paths.policy}
+      - ${paths.frames}
+    params:
+      - export
+    outs:
+      - ${paths.onnx}/fp32
+    metrics:
+      - ${paths.metrics}/export.json:
+          cache: false
+
+  generate_dataset:
+    cmd: python pipeline/generate_dataset.py
+    deps:
+      - pipeline/generate_dataset.py
+      - src/edgedrive/dataset.py
+      - src/edgedrive/episodes.py
+      - src/edgedrive/edge/models.py
+      - src/edgedrive/sim
+      - ${paths.onnx}/fp32
+    params:
+      - env
+      - dataset
+    outs:
+      - ${paths.dataset}
+    metrics:
+      - ${paths.metrics}/generate_dataset.json:
+          cache: false
+
+  quantize:
+    cmd: python pipeline/quantize.py
+    deps:
+      - pipeline/quantize.py
+      - src/edgedrive/quantize.py
+      - src/edgedrive/export.py
+      - src/edgedrive/bundle.py
+      - ${paths.onnx}/fp32
+      - ${paths.frames}
+    params:
+      - quantize
+    outs:
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+    metrics:
+      - ${paths.metrics}/quantize.json:
+          cache: false
+
+  edge_eval:
+    cmd: python pipeline/edge_eval.py
+    deps:
+      - pipeline/edge_eval.py
+      - src/edgedrive/edge_eval.py
+      - src/edgedrive/emulator.py
+      - src/edgedrive/edge
+      - docker/edge-requirements.txt
+      - ${paths.onnx}/fp32
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+      - ${paths.dataset}
+    params:
+      - edge
+    metrics:
+      - ${paths.metrics}/edge_eval.json:
+          cache: false
+
+  pil:
+    cmd: python pipeline/pil.py
+    deps:
+      - pipeline/pil.py
+      - src/edgedrive/pil.py
+      - src/edgedrive/episodes.py
+      - src/edgedrive/emulator.py
+      - src/edgedrive/edge
+      - src/edgedrive/sim
+      - ${paths.onnx}/fp32
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+      - ${paths.metrics}/generate_dataset.json
+    params:
+      - env
+      - edge
+      - pil
+      - dataset.seed
+    metrics:
+      - ${paths.metrics}/pil.json:
+          cache: false
+
+  gate:
+    cmd: python pipeline/gate.py
+    deps:
+      - pipeline/gate.py
+      - src/edgedrive/gates.py
+      - ${paths.metrics}/edge_eval.json
+      - ${paths.metrics}/pil.json
+      - ${paths.metrics}/generate_dataset.json
+      - ${paths.onnx}/fp32
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+    params:
+      - gates
+    outs:
+      - ${paths.reports}/gate.md:
+          cache: false
+    metrics:
+      - ${paths.metrics}/gate.json:
+          cache: false
+
 plots:
   - VAE loss per epoch:
       x: epoch

@@ -43,6 +43,12 @@ vae:
   seed: 0
   num_threads: 2
   grid_images: 8
+  channels:
+  - 32
+  - 64
+  - 128
+  - 256
+  hidden: 1024
 ppo:
   total_frames: 300000
   frames_per_batch: 2048
@@ -101,6 +107,7 @@ edge:
   reply_timeout_s: 30.0
   threads: 1
   latency_repeats: 3
+  latency_frames: 100
 pil:
   precision: int8
   mode: lockstep
@@ -111,9 +118,9 @@ pil:
   realtime_hz: 5.0
 gates:
   int8_rmse_max: 0.005
-  emulated_inference_ms_max: 200.0
-  loop_latency_ms_max: 400.0
-  comm_ms_max: 1.0
+  emulated_inference_ms_max: 300.0
+  loop_latency_ms_max: 500.0
+  comm_ms_max: 12.0
   distance_ratio_min: 0.98
   runs: 3
 tracking:

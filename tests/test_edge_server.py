@@ -25,59 +25,10 @@ from edgedrive.edge import batch
 from edgedrive.edge import protocol as p
 from edgedrive.edge.models import ModelIntegrityError, NonFiniteOutput, load_policy_pair, sha256_file
 
-H, W, C = 80, 160, 3
-LATENT, NAV = 95, 5
-BLOCKS = 32  # the test encoder averages the image in 32 contiguous blocks: cheap, yet pixel-dependent
+from edgedrive.trivial_models import BLOCKS, C, H, LATENT, NAV, W, actor_graph, encoder_graph
+from edgedrive.trivial_models import save as _save
+
 SIGMA, SEED = 0.2, 7
-
-
-# --- models honouring the contract -----------------------------------------------------------------
-
-
-def _save(graph: onnx.GraphProto, path: Path) -> dict:
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
-
-
-def encoder_graph(rng: np.random.Generator) -> onnx.GraphProto:
-    """pixels uint8 [N,80,160,3] → Cast → Reshape [N,32,1200] → ReduceMean → /255 → MatMul + bias → latent."""
-    inits = [
-        numpy_helper.from_array(np.array([-1, BLOCKS, H * W * C // BLOCKS], np.int64), "blocks"),
-        numpy_helper.from_array(np.array(1 / 255, np.float32), "scale"),
-        numpy_helper.from_array((rng.normal(size=(BLOCKS, LATENT)) / np.sqrt(BLOCKS)).astype(np.float32), "w"),
-        numpy_helper.from_array(rng.normal(scale=0.1, size=LATENT).astype(np.float32), "b"),
-    ]
-    nodes = [
-        helper.make_node("Cast", ["pixels"], ["f"], to=TensorProto.FLOAT),
-        helper.make_node("Reshape", ["f", "blocks"], ["r"]),
-        helper.make_node("ReduceMean", ["r"], ["m"], axes=[2], keepdims=0),
-        helper.make_node("Mul", ["m", "scale"], ["s"]),
-        helper.make_node("MatMul", ["s", "w"], ["z"]),
-        helper.make_node("Add", ["z", "b"], ["latent"]),
-    ]
-    return helper.make_graph(
-        nodes, "encoder", [helper.make_tensor_value_info("pixels", TensorProto.UINT8, ["N", H, W, C])],
-        [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["N", LATENT])], inits)
-
-
-def actor_graph(rng: np.random.Generator, non_finite: bool = False) -> onnx.GraphProto:
-    """Concat(latent, nav) → MatMul → Tanh → mean; with ``non_finite``, Sqrt(Tanh − 2): always NaN."""
-    inits = [numpy_helper.from_array((rng.normal(size=(LATENT + NAV, 2)) * 0.1).astype(np.float32), "w")]
-    nodes = [
-        helper.make_node("Concat", ["latent", "nav"], ["x"], axis=1),
-        helper.make_node("MatMul", ["x", "w"], ["z"]),
-        helper.make_node("Tanh", ["z"], ["t" if non_finite else "mean"]),
-    ]
-    if non_finite:
-        inits.append(numpy_helper.from_array(np.array(2.0, np.float32), "two"))
-        nodes += [helper.make_node("Sub", ["t", "two"], ["u"]), helper.make_node("Sqrt", ["u"], ["mean"])]
-    return helper.make_graph(
-        nodes, "actor",
-        [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["N", LATENT]),
-         helper.make_tensor_value_info("nav", TensorProto.FLOAT, ["N", NAV])],
-        [helper.make_tensor_value_info("mean", TensorProto.FLOAT, ["N", 2])], inits)
 
 
 @pytest.fixture(scope="module")
@@ -465,8 +416,11 @@ def test_batch_means_match_the_host_and_timings_are_recorded(models, reference, 
     assert summary["frames"] == 6 and summary["repeats"] == 2 and summary["machine"] == platform.machine()
     assert summary["encoder_ms_median"] > 0 and summary["actor_ms_median"] > 0
     with np.load(out_path) as out:
-        assert sorted(out.files) == ["actor_s", "encoder_s", "means"]
+        assert sorted(out.files) == ["actor_s", "encoder_s", "means", "repeat_actor_s", "repeat_encoder_s", "repeat_index"]
         means, encoder_s, actor_s = out["means"], out["encoder_s"], out["actor_s"]
+        # without --latency-frames the timed repeats are the full passes
+        np.testing.assert_array_equal(out["repeat_index"], np.arange(6))
+        np.testing.assert_array_equal(out["repeat_encoder_s"], encoder_s)
     assert means.dtype == np.float32 and means.shape == (6, 2)
     assert encoder_s.dtype == actor_s.dtype == np.float64 and encoder_s.shape == actor_s.shape == (2, 6)
     assert (encoder_s > 0).all() and (actor_s > 0).all()
@@ -474,6 +428,22 @@ def test_batch_means_match_the_host_and_timings_are_recorded(models, reference, 
         expected = [reference.mean(px, nv) for px, nv in zip(data["pixels"], data["nav"])]
     np.testing.assert_array_equal(means, expected)
     assert [f.name for f in out_path.parent.iterdir()] == ["edge.npz"]  # no temporary left behind
+
+
+def test_batch_latency_frames_time_a_subset_after_one_full_pass(models, reference, dataset, tmp_path):
+    out_path = tmp_path / "edge.npz"
+    run = subprocess.run([sys.executable, "-m", "edgedrive.edge.batch", *model_args(models), "--dataset",
+                          str(dataset), "--out", str(out_path), "--repeats", "3", "--latency-frames", "3",
+                          "--warmup", "0"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    with np.load(out_path) as out:
+        assert out["means"].shape == (6, 2) and out["encoder_s"].shape == (1, 6)
+        np.testing.assert_array_equal(out["repeat_index"], [0, 2, 5])  # evenly spaced over the dataset
+        assert out["repeat_encoder_s"].shape == out["repeat_actor_s"].shape == (3, 3)
+        assert (out["repeat_encoder_s"] > 0).all()
+        with np.load(dataset) as data:
+            expected = [reference.mean(px, nv) for px, nv in zip(data["pixels"], data["nav"])]
+        np.testing.assert_array_equal(out["means"], expected)
 
 
 def test_batch_refuses_a_bad_hash_or_dataset_and_writes_nothing(models, dataset, tmp_path, capsys):

@@ -1,6 +1,6 @@
-"""The training half for real: `dvc repro` of collect → train_vae → train_ppo on experiment=smoke in a
-temporary copy, its MLflow runs, an idempotent second repro, an interrupted train_ppo that resumes, and
-stages refusing missing inputs."""
+"""The whole DAG for real: `dvc repro` of every stage on experiment=smoke in a temporary copy (the
+emulated Pi included), its MLflow runs, an idempotent second repro, an interrupted train_ppo that
+resumes, and stages refusing missing inputs."""
 
 from __future__ import annotations
 
@@ -16,34 +16,11 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import ROOT, _dvc, _run
 from edgedrive.compose import compose_params
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
-
-
-def _run(args, cwd, timeout=900, env=None):
-    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-
-
-def _dvc(*args, cwd):
-    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd)
-
-
-@pytest.fixture(scope="module")
-def smoke_repo(tmp_path_factory) -> Path:
-    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
-    repo = tmp_path_factory.mktemp("smoke-repo")
-    for name in ("dvc.yaml", "pipeline", "conf"):
-        src = ROOT / name
-        (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
-    shutil.copytree(ROOT / "src", repo / "src")  # stage deps (code) are paths inside the repo
-    (repo / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"]), sort_keys=False))
-    assert _run(["git", "init", "-q"], cwd=repo).returncode == 0
-    assert _dvc("init", "-q", cwd=repo).returncode == 0
-    proc = _dvc("repro", cwd=repo)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return repo
+STAGES = {"collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pil", "gate"}
 
 
 def test_repro_writes_every_declared_output(smoke_repo):
@@ -58,6 +35,17 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "plots/train_ppo/iterations.csv",
         "reports/vae_reconstructions.png",
         "reports/ppo_learning_curves.png",
+        "models/onnx/fp32/manifest.json",
+        "models/onnx/fp16/manifest.json",
+        "models/onnx/int8/manifest.json",
+        "data/eval/episodes.json",
+        "metrics/export.json",
+        "metrics/generate_dataset.json",
+        "metrics/quantize.json",
+        "metrics/edge_eval.json",
+        "metrics/pil.json",
+        "metrics/gate.json",
+        "reports/gate.md",
         "dvc.lock",
     ):
         assert (smoke_repo / rel).is_file(), rel
@@ -65,6 +53,10 @@ def test_repro_writes_every_declared_output(smoke_repo):
     assert collect["frames"] == 300 and collect["shards"] == 3
     ppo = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())
     assert ppo["frames"] >= 512 and ppo["eval_episodes"] == 1
+    gate = json.loads((smoke_repo / "metrics/gate.json").read_text())
+    assert gate["passed"] and len(gate["verdicts"]) == 5
+    edge_eval = json.loads((smoke_repo / "metrics/edge_eval.json").read_text())
+    assert edge_eval["label"] == "emulated" and set(edge_eval["precisions"]) == {"fp32", "fp16", "int8"}
     # finished: the resumable checkpoint is gone, so the next run starts afresh
     assert not (smoke_repo / "checkpoints/ppo/last.pt").exists()
     rows = (smoke_repo / "plots/train_ppo/iterations.csv").read_text().splitlines()
@@ -78,7 +70,7 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     exp = client.get_experiment_by_name("edgedrive")
     runs = client.search_runs([exp.experiment_id])
     by_stage = {r.data.tags["stage"]: r for r in runs}
-    assert set(by_stage) == {"collect", "train_vae", "train_ppo"}
+    assert set(by_stage) == STAGES
     for run in runs:
         assert run.data.tags["git_commit"]
         assert run.data.params["ppo.clip_epsilon"] == "0.2"

@@ -9,3 +9,6 @@ connect_timeout_s: 120.0
 reply_timeout_s: 30.0
 threads: 1
 latency_repeats: 3
+# The timed repeats cover this many evenly spaced frames (RMSE always covers the whole dataset):
+# emulated fp32 costs hundreds of ms a frame.
+latency_frames: 100

@@ -1,5 +1,8 @@
 # @package _global_
 # Every stage for real, on tiny sizes: finishes in seconds to a minute. Tests compose this.
+defaults:
+  - override /gates: smoke
+
 experiment_name: smoke
 env:
   max_steps: 200
@@ -8,6 +11,9 @@ collect:
   shard_size: 100
 vae:
   epochs: 2
+  # narrow widths keep the emulated-Pi stages (fp32 runs in software float there) to seconds
+  channels: [8, 16, 32, 64]
+  hidden: 128
   batch_size: 32
   grid_images: 4
 ppo:
@@ -22,8 +28,10 @@ ppo:
 export:
   parity_frames: 16
 dataset:
-  episodes: 2
+  episodes: 3
 quantize:
   calibration_frames: 64
 pil:
-  episodes: 1
+  episodes: 3  # gates.runs medians need 3 runs
+edge:
+  latency_frames: 8

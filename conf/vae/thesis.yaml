@@ -1,2 +1,11 @@
-{latent_dim: 95, epochs: 10, batch_size: 64, lr: 0.0001, kl_weight: 1.0, val_fraction: 0.1,
-  seed: 0, num_threads: 2, grid_images: 8}
+latent_dim: 95
+epochs: 10
+batch_size: 64
+lr: 0.0001
+kl_weight: 1.0
+val_fraction: 0.1
+seed: 0
+num_threads: 2
+grid_images: 8
+channels: [32, 64, 128, 256]
+hidden: 1024

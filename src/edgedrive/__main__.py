@@ -2,6 +2,7 @@
 
   compose [OVERRIDES...] [--out params.yaml]   compose conf/ with Hydra into params.yaml
   bench [ARGS...]                              simulator and training throughput (see edgedrive.bench)
+  promote VERSION [--precision int8]           alias "champion" on a registered version whose gates passed
 """
 
 from __future__ import annotations
@@ -19,6 +20,10 @@ def main(argv: list[str] | None = None) -> int:
     comp.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=smoke ppo.lr=3e-4")
     comp.add_argument("--out", default="params.yaml")
     sub.add_parser("bench", help="throughput benchmark", add_help=False)
+    prom = sub.add_parser("promote", help="set alias champion on a model version whose gates passed")
+    prom.add_argument("version")
+    prom.add_argument("--precision", default="int8", choices=["fp32", "fp16", "int8"])
+    prom.add_argument("--tracking-uri", default=None, help="default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml")
     if argv[:1] == ["bench"]:
         from edgedrive.bench import main as bench_main
 
@@ -34,6 +39,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print(f"wrote {args.out}")
+    if args.command == "promote":
+        from edgedrive.config import load
+        from edgedrive.gates import promote
+        from edgedrive.stage import StageError
+        from edgedrive.tracking import tracking_uri
+
+        uri = args.tracking_uri or tracking_uri(load("params.yaml"))
+        try:
+            print(promote(args.version, args.precision, uri))
+        except StageError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 

@@ -126,6 +126,10 @@ class VaeConfig:
     """torch intra-op threads."""
     grid_images: int
     """Frames shown in the input-vs-reconstruction PNG."""
+    channels: list[int]
+    """Encoder conv widths (4 stride-2 layers; the thesis: 32, 64, 128, 256); the decoder mirrors them."""
+    hidden: int
+    """Width of the encoder's fully connected layer before the latent heads (the thesis: 1024)."""
 
 
 @dataclass
@@ -239,7 +243,9 @@ class EdgeConfig:
     threads: int
     """onnxruntime intra-op threads on the edge."""
     latency_repeats: int
-    """Passes over the dataset per precision in edge_eval; latencies are reported as medians over them."""
+    """Timed passes per precision in edge_eval; latencies are reported as medians over them."""
+    latency_frames: int
+    """Frames (evenly spaced) the timed passes cover; 0 = the whole dataset. RMSE always covers it all."""
 
 
 @dataclass
@@ -368,6 +374,7 @@ def _positive(cfg: Config) -> dict[str, float]:
         "edge.reply_timeout_s": cfg.edge.reply_timeout_s,
         "edge.threads": cfg.edge.threads,
         "edge.latency_repeats": cfg.edge.latency_repeats,
+        "vae.hidden": cfg.vae.hidden,
         "pil.episodes": cfg.pil.episodes,
         "pil.sigma": cfg.pil.sigma,
         "pil.realtime_hz": cfg.pil.realtime_hz,
@@ -407,6 +414,10 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"collect.random_action_prob must lie in [0, 1], got {cfg.collect.random_action_prob}")
     if not 0 < cfg.vae.val_fraction < 1:
         raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {cfg.vae.val_fraction}")
+    if len(cfg.vae.channels) != 4 or min(cfg.vae.channels) <= 0:
+        raise ConfigError(f"vae.channels must be 4 positive widths, got {cfg.vae.channels}")
+    if cfg.edge.latency_frames < 0:
+        raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
     if cfg.vae.kl_weight < 0:
         raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
     choices = {
@@ -420,6 +431,11 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
     if not 0 <= cfg.edge.port < 65536:
         raise ConfigError(f"edge.port must lie in [0, 65535], got {cfg.edge.port}")
+    if cfg.pil.episodes > cfg.dataset.episodes:
+        raise ConfigError(
+            f"pil.episodes ({cfg.pil.episodes}) must be <= dataset.episodes ({cfg.dataset.episodes}): "
+            "each PIL episode is compared with the host episode of the same seed"
+        )
     if cfg.gates.runs < 3:
         raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
     p = cfg.ppo

@@ -314,7 +314,7 @@ def train_vae_stage(cfg: Config) -> None:
     torch.set_num_threads(v.num_threads)
     torch.manual_seed(v.seed)
     generator = torch.Generator().manual_seed(v.seed)
-    model = VAE(v.latent_dim, height, width)
+    model = VAE(v.latent_dim, height, width, tuple(v.channels), v.hidden)
     optimizer = torch.optim.Adam(model.parameters(), lr=v.lr)
     log.info("training on %d frames, validating on %d, %d epochs", len(train_idx), len(val_idx), v.epochs)
 

@@ -1,13 +1,18 @@
 """Offline inference over an evaluation dataset on the edge node: action means and per-frame timings.
 
     python -m edgedrive.edge.batch --encoder E --encoder-sha256 H --actor A --actor-sha256 H \\
-        --dataset IN.npz --out OUT.npz [--repeats 3] [--threads 1] [--warmup 5]
+        --dataset IN.npz --out OUT.npz [--repeats 3] [--latency-frames 0] [--threads 1] [--warmup 5]
 
 IN.npz holds ``pixels`` uint8 [N,H,W,3] and ``nav`` float32 [N,K] (other arrays, e.g. ``episode``, are
 ignored). Frames run one at a time (batch 1, as in the closed loop), encoder then actor, each timed
 with ``time.perf_counter``; ``--warmup`` untimed frames come first. Every repeat must give exactly the
 same means (onnxruntime on one thread is deterministic), else the run fails. OUT.npz (written to a
 temporary name, then renamed) holds ``means`` float32 [N,2], ``encoder_s`` and ``actor_s`` float64 [R,N].
+With ``--latency-frames K`` (0 < K < N) the whole dataset is run once (``means``, ``encoder_s`` and
+``actor_s`` are then [1,N]) and the ``--repeats`` timed passes run over K evenly spaced frames only:
+``repeat_index`` [K], ``repeat_encoder_s`` and ``repeat_actor_s`` [R,K]. Without it the repeat arrays
+are the full passes. Emulated fp32 costs hundreds of ms a frame, so repeating the whole dataset is
+out of reach there, while the spread of a latency needs only a sample.
 One line of JSON goes to stdout: median milliseconds per frame and the machine. Used by the edge_eval
 stage inside the emulated Pi, so: numpy, onnxruntime and the standard library only.
 """
@@ -134,6 +139,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--dataset", required=True, help="input npz: pixels, nav")
     parser.add_argument("--out", required=True, help="output npz: means, encoder_s, actor_s")
     parser.add_argument("--repeats", type=_at_least(1), default=3, help="timed passes over the dataset")
+    parser.add_argument("--latency-frames", type=_at_least(0), default=0,
+                        help="time the repeats over this many evenly spaced frames (0: the whole dataset)")
     parser.add_argument("--threads", type=_at_least(1), default=1, help="onnxruntime intra-op threads")
     parser.add_argument("--warmup", type=_at_least(0), default=5, help="untimed frames before the first pass")
     return parser.parse_args(argv)
@@ -148,8 +155,18 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # integrity, contract, missing or malformed input: a message, not a traceback
         print(f"edge batch: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         return 2
-    means, encoder_s, actor_s = measure(policy, pixels, nav, args.repeats, args.warmup)
-    write_npz(args.out, means=means, encoder_s=encoder_s, actor_s=actor_s)
+    n = len(pixels)
+    if 0 < args.latency_frames < n:
+        means, encoder_s, actor_s = measure(policy, pixels, nav, 1, args.warmup)
+        index = np.unique(np.linspace(0, n - 1, args.latency_frames).round().astype(np.int64))
+        sub_means, rep_enc, rep_act = measure(policy, pixels[index], nav[index], args.repeats, 0)
+        if not np.array_equal(sub_means, means[index]):
+            raise RuntimeError("the latency passes gave different means than the full pass")
+    else:
+        means, encoder_s, actor_s = measure(policy, pixels, nav, args.repeats, args.warmup)
+        index, rep_enc, rep_act = np.arange(n), encoder_s, actor_s
+    write_npz(args.out, means=means, encoder_s=encoder_s, actor_s=actor_s,
+              repeat_index=index, repeat_encoder_s=rep_enc, repeat_actor_s=rep_act)
     print(json.dumps(summary(means, encoder_s, actor_s, args.threads)), flush=True)
     return 0
 

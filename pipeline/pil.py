@@ -1,0 +1,9 @@
+"""DVC stage pil: the processor-in-the-loop closed loop with the edge node (Table 5.7)."""
+
+import sys
+
+from edgedrive.pil import pil_stage
+from edgedrive.stage import stage_main
+
+if __name__ == "__main__":
+    sys.exit(stage_main("pil", pil_stage))

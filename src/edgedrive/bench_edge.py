@@ -1,0 +1,117 @@
+"""The deployment benchmark (figures, not tests), in one run:
+
+  * protocol overhead: serialise + loopback round trip of one 80x160x3 frame against an edge server with a
+    trivial model on the host (target ≤ 1 ms per step);
+  * for each precision's bundle (``paths.onnx``, from ``dvc repro``): encoder + actor latency per frame on
+    the emulated Pi and on the host, and the emulated INT8/FP32 and FP16/FP32 ratios.
+
+    python -m edgedrive.bench_edge [--steps 500] [--frames 20] [--params params.yaml] [--no-bundles]
+
+Logged to MLflow as run ``bench_edge``. Emulated figures are labelled emulated: they are not Pi timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from edgedrive import bundle
+from edgedrive.config import Config, load
+from edgedrive.pil import EdgeNode, client_for
+from edgedrive.stats import median_spread
+
+TARGET_PROTOCOL_MS = 1.0
+
+
+def protocol_overhead(cfg: Config, steps: int) -> dict[str, float]:
+    """Median ms per step of serialise / round trip / edge compute / communication against a trivial model."""
+    from edgedrive.trivial_models import actor_graph, encoder_graph, save
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory(prefix="bench-edge-") as tmp:
+        root = Path(tmp)
+        save(encoder_graph(rng), root / bundle.ENCODER_FILE)
+        save(actor_graph(rng), root / bundle.ACTOR_FILE)
+        bundle.write_manifest(root, "fp32", 95, [80, 160, 3], 0.2, {"vae_sha256": "trivial", "policy_sha256": "trivial"})
+        edge = dataclasses.replace(cfg.edge, runtime="host", port=0)
+        pixels = rng.integers(0, 256, (80, 160, 3), dtype=np.uint8)
+        nav = rng.normal(size=5).astype(np.float32)
+        timings: dict[str, list[float]] = {}
+        with EdgeNode(edge, root, sigma=0.2, seed=0, deterministic=True) as node, client_for(node, edge) as client:
+            for i in range(steps + 20):
+                _, _, t = client.request(pixels, nav)
+                if i >= 20:  # warm-up steps are not counted
+                    for key, value in t.items():
+                        timings.setdefault(key, []).append(value * 1e3)
+    return {f"protocol/{k}_ms_median": float(np.median(v)) for k, v in timings.items()}
+
+
+def bundle_latencies(cfg: Config, frames: int) -> dict[str, float]:
+    """Per precision: median ms per frame (3 timed passes over ``frames`` frames) emulated and on the host."""
+    from edgedrive.edge_eval import run_batch, runtime_label
+    from edgedrive.shards import load_frames
+
+    pixels, nav = load_frames(cfg.paths.frames, with_nav=True)
+    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    out: dict[str, float] = {}
+    label = runtime_label(cfg.edge)
+    with tempfile.TemporaryDirectory(prefix="bench-edge-") as tmp:
+        work = Path(tmp)
+        np.savez(work / "in.npz", pixels=pixels[pick], nav=nav[pick], episode=np.zeros(frames, np.int32))
+        for precision in ("fp32", "fp16", "int8"):
+            bundle_dir = Path(cfg.paths.onnx) / precision
+            for name, edge in ((label, cfg.edge), ("host", dataclasses.replace(cfg.edge, runtime="host"))):
+                result = run_batch(dataclasses.replace(edge, latency_frames=0), bundle_dir, work, precision, repeats=3)
+                per_repeat = np.median(result["encoder_s"] + result["actor_s"], axis=1) * 1e3
+                spread = median_spread(per_repeat)
+                out[f"{precision}/ms_per_frame_{name}"] = spread["median"]
+                out[f"{precision}/ms_per_frame_{name}_rel_spread"] = spread["rel_spread"]
+    for precision in ("fp16", "int8"):
+        for name in (label, "host"):
+            out[f"ratio/{precision}_over_fp32_{name}"] = out[f"{precision}/ms_per_frame_{name}"] / out[f"fp32/ms_per_frame_{name}"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m edgedrive.bench_edge", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=500, help="round trips for the protocol overhead")
+    parser.add_argument("--frames", type=int, default=20, help="frames per timed pass for each bundle")
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--no-bundles", action="store_true", help="only the protocol overhead")
+    args = parser.parse_args(argv)
+    cfg = load(args.params)
+    figures = protocol_overhead(cfg, args.steps)
+    if not args.no_bundles:
+        missing = [p for p in ("fp32", "fp16", "int8") if not (Path(cfg.paths.onnx) / p / bundle.MANIFEST_FILE).is_file()]
+        if missing:
+            print(f"error: bundles missing for {missing} in {cfg.paths.onnx}: run `dvc repro quantize` first", file=sys.stderr)
+            return 1
+        figures.update(bundle_latencies(cfg, args.frames))
+    width = max(len(k) for k in figures)
+    print(f"{'figure':<{width}}  value")
+    for key, value in figures.items():
+        print(f"{key:<{width}}  {value:10.4f}")
+    overhead = figures["protocol/loop_ms_median"]
+    print(f"protocol overhead per step (host loopback): {overhead:.3f} ms, target <= {TARGET_PROTOCOL_MS} ms: "
+          f"{'met' if overhead <= TARGET_PROTOCOL_MS else 'NOT met'}")
+    print("(emulated = qemu-user Cortex-A72 on this host: not Raspberry Pi timings)")
+    import mlflow
+
+    from edgedrive.tracking import tracking_uri
+
+    mlflow.set_tracking_uri(tracking_uri(cfg))
+    mlflow.set_experiment(cfg.tracking.experiment)
+    with mlflow.start_run(run_name="bench_edge", tags={"stage": "bench_edge"}):
+        mlflow.log_metrics(figures)
+    print(json.dumps(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Driving whole evaluation episodes with any policy (host onnxruntime, or the edge node over TCP) and
+summarising them in the thesis's table columns."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edgedrive.sim.env import OUTCOMES, DriveEnv
+
+# policy(pixels, nav) -> (action, mean, timings in seconds by name)
+Policy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, dict[str, float]]]
+
+
+class EpisodeAborted(RuntimeError):
+    """The policy failed mid-episode (e.g. the edge node died); carries the partial record."""
+
+    def __init__(self, reason: str, steps: int) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.steps = steps
+
+
+@dataclass
+class Episode:
+    """One episode: per-step arrays and the summary row."""
+
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    summary: dict[str, float | int | str] = field(default_factory=dict)
+
+
+def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -> Episode:
+    """Run one episode from the route's start (``env`` in evaluation mode)."""
+    obs, info = env.reset(seed=seed)
+    pixels, navs, means, actions, rewards, speeds, offsets = [], [], [], [], [], [], []
+    timings: dict[str, list[float]] = {}
+    wall = time.perf_counter()
+    done = False
+    steps = 0
+    while not done:
+        try:
+            action, mean, times = policy(obs["pixels"], obs["nav"])
+        except Exception as exc:  # the caller decides whether this is fatal; the episode is not
+            raise EpisodeAborted(f"{type(exc).__name__}: {exc}", steps) from exc
+        if keep_frames:
+            pixels.append(obs["pixels"])
+        navs.append(obs["nav"])
+        means.append(np.asarray(mean, np.float32))
+        actions.append(np.asarray(action, np.float32))
+        for key, value in times.items():
+            timings.setdefault(key, []).append(value)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        speeds.append(info["speed_kmh"])
+        offsets.append(abs(float(obs["nav"][3])))
+        steps += 1
+        done = terminated or truncated
+    wall = time.perf_counter() - wall
+    arrays = {
+        "nav": np.asarray(navs, np.float32),
+        "mean": np.asarray(means, np.float32),
+        "action": np.asarray(actions, np.float32),
+        "reward": np.asarray(rewards, np.float32),
+        **{f"{k}_s": np.asarray(v, np.float64) for k, v in timings.items()},
+    }
+    if keep_frames:
+        arrays["pixels"] = np.asarray(pixels, np.uint8)
+    outcome = OUTCOMES[int(info["outcome"])]
+    summary: dict[str, float | int | str] = {
+        "steps": steps,
+        "sim_time_s": steps / env.cfg.policy_frequency,
+        "wall_time_s": wall,
+        "reward": float(np.sum(rewards)),
+        "distance_m": float(info["route_distance"]),
+        "completed": int(info["route_complete"] > 0),
+        "outcome": outcome,
+        "collision": int(outcome == "collision"),
+        "speed_kmh": float(np.mean(speeds)),
+        "mean_abs_offset_m": float(np.mean(offsets)),
+    }
+    for key, values in timings.items():
+        summary[f"{key}_ms"] = float(np.mean(values) * 1e3)
+    return Episode(arrays, summary)
+
+
+def table_means(rows: list[dict], keys: list[str]) -> dict[str, float]:
+    """Average of each numeric column over episodes."""
+    return {k: float(np.mean([float(r[k]) for r in rows])) for k in keys if all(k in r for r in rows)}

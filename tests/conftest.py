@@ -1,0 +1,41 @@
+"""Shared fixtures: the smoke pipeline reproduced once per test session in a temporary copy."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from edgedrive.compose import compose_params
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, cwd, timeout=900, env=None):
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def _dvc(*args, cwd):
+    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd)
+
+
+@pytest.fixture(scope="session")
+def smoke_repo(tmp_path_factory) -> Path:
+    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
+    repo = tmp_path_factory.mktemp("smoke-repo")
+    for name in ("dvc.yaml", "pipeline", "conf", "docker"):
+        src = ROOT / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
+    shutil.copytree(ROOT / "src", repo / "src")  # stage deps (code) are paths inside the repo
+    (repo / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"]), sort_keys=False))
+    assert _run(["git", "init", "-q"], cwd=repo).returncode == 0
+    assert _dvc("init", "-q", cwd=repo).returncode == 0
+    proc = _dvc("repro", cwd=repo)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return repo
+
+

@@ -1,0 +1,29 @@
+"""The deployment benchmark runs for real and logs its figures (behaviour, not speed)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import mlflow
+import pytest
+
+from edgedrive.bench_edge import main
+
+pytestmark = pytest.mark.slow
+
+
+def test_bench_edge_prints_and_logs_every_figure(smoke_repo, monkeypatch, capsys, tmp_path):
+    monkeypatch.chdir(smoke_repo)
+    uri = f"sqlite:///{tmp_path / 'bench.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    assert main(["--steps", "30", "--frames", "2"]) == 0
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("protocol/loop_ms_median", "protocol/comm_ms_median", "int8/ms_per_frame_emulated",
+                "fp32/ms_per_frame_host", "ratio/int8_over_fp32_emulated", "ratio/fp16_over_fp32_emulated"):
+        assert key in figures and math.isfinite(figures[key]) and figures[key] > 0, key
+    runs = mlflow.MlflowClient(tracking_uri=uri).search_runs(
+        [mlflow.MlflowClient(tracking_uri=uri).get_experiment_by_name("edgedrive").experiment_id]
+    )
+    assert runs[0].data.tags["stage"] == "bench_edge"
+    assert runs[0].data.metrics["protocol/loop_ms_median"] == pytest.approx(figures["protocol/loop_ms_median"])

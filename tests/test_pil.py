@@ -1,0 +1,115 @@
+"""The PIL client for real: an unreachable edge node, an edge node killed mid-episode, lock-step and
+real-time modes against a real edge server on the smoke pipeline's bundles."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import _run
+from edgedrive.config import from_dict
+from edgedrive.pil import EdgeClient, EdgeNode, EdgeUnreachable, PilFailed, client_for, run_pil
+
+pytestmark = pytest.mark.slow
+
+
+def _cfg(repo: Path, **edge):
+    cfg = from_dict(yaml.safe_load((repo / "params.yaml").read_text()))
+    paths = {f.name: str(repo / getattr(cfg.paths, f.name)) for f in dataclasses.fields(cfg.paths)}
+    cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, **paths))
+    return dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, **edge))
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_edge_node_fails_within_the_timeout():
+    client = EdgeClient("127.0.0.1", _closed_port(), connect_timeout_s=1.0, reply_timeout_s=1.0)
+    start = time.monotonic()
+    with pytest.raises(EdgeUnreachable, match=r"not reachable within 1 s"):
+        client.connect()
+    assert time.monotonic() - start < 3.0
+
+
+def test_lockstep_on_host_runtime_matches_the_host_baseline(smoke_repo):
+    cfg = _cfg(smoke_repo, runtime="host")
+    report = run_pil(cfg)
+    assert report["runtime"] == "host" and not report["emulated"]
+    assert len(report["episodes"]) == cfg.pil.episodes
+    lat = report["latency"]
+    assert lat["loop_ms_median"] >= lat["edge_compute_ms_median"] > 0
+    assert lat["comm_ms_median"] >= 0
+    # the same seeds and the same sampling noise on both sides: the quantized agent drives like fp32
+    assert report["distance_ratio"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_realtime_mode_counts_deadline_misses(smoke_repo):
+    cfg = _cfg(smoke_repo, runtime="host")
+    fast = dataclasses.replace(cfg, pil=dataclasses.replace(cfg.pil, mode="realtime", realtime_hz=20.0, episodes=1))
+    report = run_pil(fast)
+    row = report["episodes"][0]
+    assert row["steps"] > 0 and 0 <= row["deadline_misses"] <= row["steps"]
+    # the emulated Pi needs tens of ms per INT8 step: at 50 Hz (20 ms ticks) most steps hold the last action
+    emulated = _cfg(smoke_repo, runtime="rootfs")
+    hopeless = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, mode="realtime", realtime_hz=50.0, episodes=1))
+    row = run_pil(hopeless)["episodes"][0]
+    assert row["deadline_misses"] > row["steps"] / 2
+
+
+def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypatch):
+    cfg = _cfg(smoke_repo, runtime="host", reply_timeout_s=5.0)
+    nodes: list[EdgeNode] = []
+    original_start, original_request = EdgeNode.start, EdgeClient.request
+
+    def start(self):
+        nodes.append(original_start(self))
+        return nodes[-1]
+
+    calls = {"n": 0}
+
+    def request(self, pixels, nav):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third step of the first episode: kill the edge process for real
+            nodes[0].proc.kill()
+            nodes[0].proc.wait()
+        return original_request(self, pixels, nav)
+
+    monkeypatch.setattr(EdgeNode, "start", start)
+    monkeypatch.setattr(EdgeClient, "request", request)
+    with pytest.raises(PilFailed, match=r"episode 0 failed after 2 steps: .*edge process not running") as info:
+        run_pil(cfg)
+    assert info.value.episode == 0 and info.value.steps == 2
+
+
+def test_pil_stage_on_the_emulated_pi_reports_emulated_timings(smoke_repo):
+    report = json.loads((smoke_repo / "metrics/pil.json").read_text())
+    assert report["emulated"] and report["runtime"] == "rootfs"
+    assert {"loop_ms_median", "comm_ms_median", "edge_compute_ms_median", "serialise_ms_median"} <= set(report["latency"])
+    assert len(report["per_episode_median_ms"]["loop"]) == len(report["episodes"]) >= 3
+
+
+def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_repo, tmp_path):
+    params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
+    params["edge"].update(runtime="remote", host="127.0.0.1", port=_closed_port(), connect_timeout_s=1.0)
+    for key, rel in params["paths"].items():
+        params["paths"][key] = str(smoke_repo / rel)
+    params["paths"]["metrics"] = str(tmp_path / "metrics")
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics/generate_dataset.json").write_text((smoke_repo / "metrics/generate_dataset.json").read_text())
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
+    proc = _run([sys.executable, str(Path(__file__).resolve().parents[1] / "pipeline/pil.py")], cwd=tmp_path, env=env, timeout=120)
+    assert proc.returncode == 1
+    assert "not reachable within 1 s" in proc.stderr
+    assert not (tmp_path / "metrics/pil.json").exists()
