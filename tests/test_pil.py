@@ -60,11 +60,15 @@ def test_realtime_mode_counts_deadline_misses(smoke_repo):
     report = run_pil(fast)
     row = report["episodes"][0]
     assert row["steps"] > 0 and 0 <= row["deadline_misses"] <= row["steps"]
-    # the emulated Pi needs tens of ms per INT8 step: at 50 Hz (20 ms ticks) most steps hold the last action
+    # ticks four times shorter than the emulated Pi's measured lock-step round trip: an answer cannot
+    # arrive within the tick it was asked in, so most steps hold the last action
     emulated = _cfg(smoke_repo, runtime="rootfs")
-    hopeless = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, mode="realtime", realtime_hz=50.0, episodes=1))
+    lockstep = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, episodes=1))
+    measured = run_pil(lockstep)["latency"]["round_trip_ms_median"]
+    hz = 4000.0 / measured
+    hopeless = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, mode="realtime", realtime_hz=hz, episodes=1))
     row = run_pil(hopeless)["episodes"][0]
-    assert row["deadline_misses"] > row["steps"] / 2
+    assert row["deadline_misses"] > row["steps"] / 2, (row, measured)
 
 
 def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypatch):
