@@ -32,6 +32,22 @@ class Episode:
     summary: dict[str, float | int | str] = field(default_factory=dict)
 
 
+def episode_summary(env: DriveEnv, info: dict, rewards: list, speeds: list, offsets: list) -> dict:
+    """The table row of a finished episode (the thesis's columns and ours)."""
+    outcome = OUTCOMES[int(info["outcome"])]
+    return {
+        "steps": len(rewards),
+        "sim_time_s": len(rewards) / env.cfg.policy_frequency,
+        "reward": float(np.sum(rewards)),
+        "distance_m": float(info["route_distance"]),
+        "completed": int(info["route_complete"] > 0),
+        "outcome": outcome,
+        "collision": int(outcome == "collision"),
+        "speed_kmh": float(np.mean(speeds)),
+        "mean_abs_offset_m": float(np.mean(offsets)),
+    }
+
+
 def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -> Episode:
     """Run one episode from the route's start (``env`` in evaluation mode)."""
     obs, info = env.reset(seed=seed)
@@ -68,19 +84,8 @@ def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -
     }
     if keep_frames:
         arrays["pixels"] = np.asarray(pixels, np.uint8)
-    outcome = OUTCOMES[int(info["outcome"])]
-    summary: dict[str, float | int | str] = {
-        "steps": steps,
-        "sim_time_s": steps / env.cfg.policy_frequency,
-        "wall_time_s": wall,
-        "reward": float(np.sum(rewards)),
-        "distance_m": float(info["route_distance"]),
-        "completed": int(info["route_complete"] > 0),
-        "outcome": outcome,
-        "collision": int(outcome == "collision"),
-        "speed_kmh": float(np.mean(speeds)),
-        "mean_abs_offset_m": float(np.mean(offsets)),
-    }
+    summary = episode_summary(env, info, rewards, speeds, offsets)
+    summary["wall_time_s"] = wall
     for key, values in timings.items():
         summary[f"{key}_ms"] = float(np.mean(values) * 1e3)
     return Episode(arrays, summary)

@@ -257,8 +257,7 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int):
     """One episode in real-time mode: the simulator ticks every 1/hz s of wall-clock time; at most one
     request is in flight; an answer that has not arrived by the tick's deadline leaves the previous
     action applied (a miss) and is used at a later tick when it arrives."""
-    from edgedrive.episodes import Episode
-    from edgedrive.sim.env import OUTCOMES
+    from edgedrive.episodes import Episode, episode_summary
 
     period = 1.0 / hz
     obs, info = env.reset(seed=seed)
@@ -292,24 +291,13 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int):
             time.sleep(pause)
     if in_flight is not None:  # let the last answer land so the connection stays in sync
         client.receive()
-    outcome = OUTCOMES[int(info["outcome"])]
-    return Episode(
-        {"reward": np.asarray(rewards, np.float32), "round_trip_s": np.asarray(latencies, np.float64)},
-        {
-            "steps": steps,
-            "sim_time_s": steps / env.cfg.policy_frequency,
-            "reward": float(np.sum(rewards)),
-            "distance_m": float(info["route_distance"]),
-            "completed": int(info["route_complete"] > 0),
-            "outcome": outcome,
-            "collision": int(outcome == "collision"),
-            "speed_kmh": float(np.mean(speeds)),
-            "mean_abs_offset_m": float(np.mean(offsets)),
-            "deadline_misses": misses,
-            "deadline_miss_rate": misses / max(steps, 1),
-            "round_trip_ms": float(np.mean(latencies) * 1e3) if latencies else float("nan"),
-        },
+    summary = episode_summary(env, info, rewards, speeds, offsets)
+    summary.update(
+        deadline_misses=misses,
+        deadline_miss_rate=misses / max(steps, 1),
+        round_trip_ms=float(np.mean(latencies) * 1e3) if latencies else float("nan"),
     )
+    return Episode({"reward": np.asarray(rewards, np.float32), "round_trip_s": np.asarray(latencies, np.float64)}, summary)
 
 
 TABLE_57 = ["sim_time_s", "reward", "distance_m", "loop_ms", "comm_ms", "edge_compute_ms", "serialise_ms", "speed_kmh", "completed"]

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from edgedrive.edge.models import EdgePolicy, load_policy_pair
+from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair
 
 
 class DatasetError(ValueError):
@@ -132,10 +132,7 @@ def _at_least(minimum: int):
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m edgedrive.edge.batch", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--encoder", required=True, help="encoder ONNX file")
-    parser.add_argument("--encoder-sha256", required=True, help="expected sha256 of the encoder file")
-    parser.add_argument("--actor", required=True, help="actor ONNX file")
-    parser.add_argument("--actor-sha256", required=True, help="expected sha256 of the actor file")
+    add_model_arguments(parser)
     parser.add_argument("--dataset", required=True, help="input npz: pixels, nav")
     parser.add_argument("--out", required=True, help="output npz: means, encoder_s, actor_s")
     parser.add_argument("--repeats", type=_at_least(1), default=3, help="timed passes over the dataset")

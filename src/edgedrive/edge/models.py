@@ -177,3 +177,11 @@ def load_policy_pair(encoder_path: str | os.PathLike, encoder_sha256: str, actor
                                  f"[N,{ACTION_DIM}]")
     return EdgePolicy(encoder, actor, image_shape, latent_dim, nav_dim, encoder_hash, actor_hash)
 
+
+
+def add_model_arguments(parser) -> None:
+    """The command-line options that name the two model files and their expected sha256."""
+    parser.add_argument("--encoder", required=True, help="encoder ONNX file")
+    parser.add_argument("--encoder-sha256", required=True, help="expected sha256 of the encoder file")
+    parser.add_argument("--actor", required=True, help="actor ONNX file")
+    parser.add_argument("--actor-sha256", required=True, help="expected sha256 of the actor file")

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from edgedrive.edge import protocol as p
-from edgedrive.edge.models import EdgePolicy, load_policy_pair
+from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair
 
 # After a fatal error, read (and drop) what the client already sent for at most this long / this much,
 # so closing does not reset the connection before the client has read the ERROR reply.
@@ -216,10 +216,7 @@ def _non_negative_float(text: str) -> float:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m edgedrive.edge.server", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--encoder", required=True, help="encoder ONNX file")
-    parser.add_argument("--encoder-sha256", required=True, help="expected sha256 of the encoder file")
-    parser.add_argument("--actor", required=True, help="actor ONNX file")
-    parser.add_argument("--actor-sha256", required=True, help="expected sha256 of the actor file")
+    add_model_arguments(parser)
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on")
     parser.add_argument("--port", type=int, default=0, help="port to listen on (0: any free port)")
     parser.add_argument("--sigma", type=_sigma, default=0.2, help="std of the Gaussian exploration noise")
