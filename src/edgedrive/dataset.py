@@ -55,7 +55,7 @@ def write_episode(directory: Path, index: int, episode: Episode) -> dict:
 
 def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray]]]:
     """The index and every episode's arrays, each file checked against the index's sha256."""
-    from edgedrive.shards import sha256_file
+    from edgedrive.shards import checked_file
 
     directory = Path(directory)
     index_path = directory / INDEX
@@ -64,11 +64,7 @@ def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray
     index = json.loads(index_path.read_text())
     episodes = []
     for entry in index["episodes"]:
-        path = directory / entry["file"]
-        if not path.is_file():
-            raise StageError(f"dataset episode missing: {path}")
-        if sha256_file(path) != entry["sha256"]:
-            raise StageError(f"dataset episode corrupt: {path}: sha256 differs from {index_path}")
+        path = checked_file(directory, entry, index_path, "dataset episode", StageError)
         with np.load(path, allow_pickle=False) as data:
             episodes.append({k: data[k] for k in data.files})
     return index, episodes

@@ -71,17 +71,23 @@ def read_manifest(directory: Path) -> dict:
     return manifest
 
 
+def checked_file(directory: Path, entry: dict, listed_in: Path, what: str, error: type[Exception]) -> Path:
+    """The file an index entry names, present and with the sha256 the index recorded; else ``error``."""
+    path = directory / entry["file"]
+    if not path.is_file():
+        raise error(f"{what} missing: {path} (listed in {listed_in})")
+    if sha256_file(path) != entry["sha256"]:
+        raise error(f"{what} corrupt: {path}: sha256 differs from {listed_in}")
+    return path
+
+
 def load_frames(directory: str | Path, with_nav: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """All frames of a collect output, each shard checked against the manifest's count and sha256."""
     directory = Path(directory)
     manifest = read_manifest(directory)
     frames, navs = [], []
     for entry in manifest["shards"]:
-        path = directory / entry["file"]
-        if not path.is_file():
-            raise ShardError(f"shard missing: {path} (listed in {directory / MANIFEST})")
-        if sha256_file(path) != entry["sha256"]:
-            raise ShardError(f"shard corrupt: {path}: sha256 differs from the manifest")
+        path = checked_file(directory, entry, directory / MANIFEST, "shard", ShardError)
         try:
             with np.load(path, allow_pickle=False) as data:
                 f, n = data["frames"], data["nav"]
