@@ -44,11 +44,11 @@ vae:
   num_threads: 2
   grid_images: 8
   channels:
+  - 16
   - 32
   - 64
   - 128
-  - 256
-  hidden: 1024
+  hidden: 512
 ppo:
   total_frames: 300000
   frames_per_batch: 2048

@@ -3,7 +3,7 @@
 defaults:
   - env: racetrack
   - collect: explore
-  - vae: thesis
+  - vae: lean
   - ppo: thesis
   - export: onnx
   - dataset: thesis

@@ -1,3 +1,4 @@
+# The thesis's encoder widths (32-64-128-256 channels, 1024 hidden). Select with `vae=thesis`.
 latent_dim: 95
 epochs: 10
 batch_size: 64
