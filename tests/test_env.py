@@ -478,15 +478,38 @@ def test_torchrl_env_state_and_no_pixels(cfg: Config, torchrl_env) -> None:
     assert td["next", "state"].shape == (t, 100)
     assert torch.isfinite(td["state"]).all()
     keys = {k if isinstance(k, str) else k[-1] for k in td.keys(include_nested=True, leaves_only=True)}
-    assert "pixels" not in keys
+    assert "pixels" not in keys and "nav" not in keys  # only the 100-d state leaves the worker
     assert "pixels" not in torchrl_env.full_observation_spec.keys(True, True)
     assert "route_distance" in keys and "episode_reward" in keys and "step_count" in keys
     assert torchrl_env.full_observation_spec["state"].shape == (100,)
-    # the state is clip(latent) ++ nav / nav_scale
-    nav_scale = torch.tensor(cfg.ppo.nav_scale)
     assert (td["state"][:, :95].abs() <= cfg.ppo.latent_clip).all()
-    torch.testing.assert_close(td["state"][:, 95:], td["nav"] / nav_scale)
-    torch.testing.assert_close(td["next", "state"][:, 95:], td["next", "nav"] / nav_scale)
+
+
+def test_state_observation_is_clipped_latent_and_scaled_nav(cfg: Config, tmp_path: Path) -> None:
+    """The wrapper both trainers use: state = clip(VAE mean of the frame) ++ nav / nav_scale."""
+    import torch
+
+    from edgedrive.state_env import make_state_env
+    from edgedrive.vae import VAE, MeanEncoder, load_vae, save_vae
+
+    threads = torch.get_num_threads()
+    torch.manual_seed(0)
+    save_vae(tmp_path / "vae.pt", VAE())
+    env = make_state_env(cfg.env, str(tmp_path / "vae.pt"), 0.05, list(cfg.ppo.nav_scale))
+    try:
+        assert env.observation_space.shape == (100,)
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (100,) and obs.dtype == np.float32 and env.observation_space.contains(obs)
+        raw, *_ = env.env.step(np.zeros(2, np.float32))  # the inner DriveEnv's own observation
+        state = env.observation(raw)
+        with torch.no_grad():
+            latent = MeanEncoder(load_vae(tmp_path / "vae.pt").encoder)(torch.from_numpy(raw["pixels"])[None])[0]
+        np.testing.assert_allclose(state[:95], latent.clamp(-0.05, 0.05).numpy(), atol=1e-6)
+        assert np.abs(state[:95]).max() <= 0.05
+        np.testing.assert_allclose(state[95:], raw["nav"] / np.asarray(cfg.ppo.nav_scale, np.float32), rtol=1e-6)
+    finally:
+        env.close()
+        torch.set_num_threads(threads)
 
 
 def test_raw_gym_wrapper_env_specs(cfg: Config) -> None:

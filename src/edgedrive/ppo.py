@@ -1,8 +1,9 @@
 """The thesis's PPO on TorchRL, top to bottom: environment with the frozen VAE encoder, actor-critic,
 fixed-σ exploration schedule, GAE, clipped loss with entropy bonus, resumable training loop.
 
-TorchRL pieces: ``GymWrapper`` + a ``Transform`` that encodes frames in the collector workers (so the
-learner sees only the 100-d state and pixels never cross process boundaries), ``MultiSyncCollector``
+TorchRL pieces: ``GymWrapper`` over the gymnasium wrapper that encodes frames in the collector workers
+(``edgedrive.state_env``: the learner sees only the 100-d state and pixels never cross process
+boundaries; the SB3 benchmark trains on the same wrapper), ``MultiSyncCollector``
 (``Collector`` with one worker), ``ProbabilisticActor`` over an ``IndependentNormal`` whose scale is the
 scheduled σ, ``GAE`` and ``ClipPPOLoss``.
 
@@ -24,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, ExcludeTransform, GymWrapper, RewardSum, StepCounter, Transform, TransformedEnv
+from torchrl.envs import Compose, GymWrapper, RenameTransform, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
@@ -36,11 +37,12 @@ from torchrl.objectives.value import GAE
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from edgedrive import atomic, tracking
-from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks, state_dim
+from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks
 from edgedrive.config import Config, EnvConfig, PpoConfig
 from edgedrive.model_files import load_checkpoint
 from edgedrive.rl_math import sigma_schedule
 from edgedrive.sim.env import DriveEnv
+from edgedrive.state_env import make_state_env
 from edgedrive.vae import MeanEncoder, load_vae
 
 log = logging.getLogger(__name__)
@@ -51,52 +53,16 @@ CHECKPOINT_FORMAT = "edgedrive.ppo-checkpoint/1"
 
 
 # ---- environment -------------------------------------------------------------------------------
-class EncodeFrame(Transform):
-    """pixels (H, W, 3) uint8 + nav (5) → state (latent_dim + 5), with the frozen VAE mean encoder."""
-
-    def __init__(self, encoder: MeanEncoder, builder: StateBuilder, latent_dim: int) -> None:
-        super().__init__(in_keys=["pixels", "nav"], out_keys=["state"])
-        self.encoder = encoder.eval().requires_grad_(False)
-        self.builder = builder
-        self.latent_dim = latent_dim
-
-    @torch.no_grad()
-    def _call(self, td: TensorDictBase) -> TensorDictBase:
-        pixels = td.get("pixels")
-        batch = pixels.shape[:-3]
-        latent = self.encoder(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*batch, self.latent_dim)
-        td.set("state", self.builder(latent, td.get("nav")))
-        return td
-
-    def _reset(self, td: TensorDictBase, td_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(td_reset)
-
-    def transform_observation_spec(self, spec):
-        spec["state"] = Unbounded(
-            shape=(*spec.shape, state_dim(self.latent_dim)), dtype=torch.float32, device=spec.device
-        )
-        return spec
-
-
 def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_scale: list[float], seed: int):
-    """The training env as TorchRL sees it (a top-level function so collector workers can rebuild it)."""
-    torch.set_num_threads(1)  # one core per worker; the learner uses both between collections
-    vae = load_vae(vae_path)
-    gym_env = DriveEnv(env_cfg, training=True)
-    base = GymWrapper(gym_env)
+    """The training env as TorchRL sees it: ``GymWrapper`` over :class:`edgedrive.state_env.StateObservation`
+    (frames encoded inside the worker process, so the learner sees only the 100-d state). A top-level
+    function so collector workers can rebuild it."""
+    base = GymWrapper(make_state_env(env_cfg, vae_path, latent_clip, nav_scale, training=True))
     # DriveEnv reports these as np.float64; declare them so (the reader's default spec is float32).
     base.set_info_dict_reader(
         default_info_dict_reader(list(INFO_KEYS), spec=[Unbounded((), dtype=torch.float64) for _ in INFO_KEYS])
     )
-    env = TransformedEnv(
-        base,
-        Compose(
-            EncodeFrame(MeanEncoder(vae.encoder), StateBuilder(latent_clip, nav_scale), vae.latent_dim),
-            ExcludeTransform("pixels"),
-            RewardSum(),
-            StepCounter(),
-        ),
-    )
+    env = TransformedEnv(base, Compose(RenameTransform(["observation"], ["state"]), RewardSum(), StepCounter()))
     env.set_seed(seed)
     return env
 
