@@ -43,6 +43,7 @@ stages:
       - src/edgedrive/ppo.py
       - src/edgedrive/agent.py
       - src/edgedrive/rl_math.py
+      - src/edgedrive/state_env.py
       - src/edgedrive/sim
       - ${paths.vae}
     params:

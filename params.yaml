@@ -123,6 +123,10 @@ gates:
   comm_ms_max: 12.0
   distance_ratio_min: 0.98
   runs: 3
+seeds:
+  extra:
+  - 1
+  - 2
 tracking:
   tracking_uri: sqlite:///mlflow.db
   experiment: edgedrive
@@ -138,4 +142,5 @@ paths:
   dataset: data/eval
   edge_eval: reports/edge_eval
   pil: reports/pil
+  seeds: seeds/runs
 experiment_name: default

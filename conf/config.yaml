@@ -11,6 +11,7 @@ defaults:
   - edge: emulated_pi
   - pil: int8_lockstep
   - gates: default
+  - seeds: three
   - tracking: local
   - paths: default
   - _self_

@@ -31,6 +31,8 @@ def smoke_repo(tmp_path_factory) -> Path:
         src = ROOT / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
     shutil.copytree(ROOT / "src", repo / "src")  # stage deps (code) are paths inside the repo
+    (repo / "seeds").mkdir()
+    shutil.copy(ROOT / "seeds" / "dvc.yaml", repo / "seeds" / "dvc.yaml")  # the seed study's pipeline
     (repo / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"]), sort_keys=False))
     assert _run(["git", "init", "-q"], cwd=repo).returncode == 0
     assert _dvc("init", "-q", cwd=repo).returncode == 0

@@ -35,3 +35,5 @@ pil:
   episodes: 3  # gates.runs medians need 3 runs
 edge:
   latency_frames: 8
+seeds:
+  extra: [1]  # one extra tiny training: the seed study's DAG in seconds

@@ -9,3 +9,4 @@ onnx: models/onnx
 dataset: data/eval
 edge_eval: reports/edge_eval
 pil: reports/pil
+seeds: seeds/runs

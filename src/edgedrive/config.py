@@ -287,6 +287,15 @@ class GatesConfig:
 
 
 @dataclass
+class SeedsConfig:
+    """The training-seed study (``seeds/dvc.yaml``, not part of the main ``dvc repro``)."""
+
+    extra: list[int]
+    """PPO seeds trained and evaluated besides ``ppo.seed`` (the main pipeline's, evaluated by
+    generate_dataset); the table covers ``ppo.seed`` + these."""
+
+
+@dataclass
 class TrackingConfig:
     """MLflow. MLFLOW_TRACKING_URI in the environment overrides tracking_uri."""
 
@@ -311,6 +320,8 @@ class PathsConfig:
     dataset: str
     edge_eval: str
     pil: str
+    seeds: str
+    """The seed study's runs: per seed, <seeds>/<seed>/{model,checkpoints,metrics,plots,reports} (seeds/dvc.yaml is its pipeline)."""
 
 
 @dataclass
@@ -327,6 +338,7 @@ class Config:
     edge: EdgeConfig
     pil: PilConfig
     gates: GatesConfig
+    seeds: SeedsConfig
     tracking: TrackingConfig
     paths: PathsConfig
     experiment_name: str
@@ -438,6 +450,11 @@ def validate(cfg: Config) -> Config:
         )
     if cfg.gates.runs < 3:
         raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
+    seeds = cfg.seeds.extra
+    if not seeds or len(set(seeds)) != len(seeds) or cfg.ppo.seed in seeds or min(seeds) < 0:
+        raise ConfigError(
+            f"seeds.extra must be distinct non-negative seeds other than ppo.seed ({cfg.ppo.seed}), got {seeds}"
+        )
     p = cfg.ppo
     if not 0 < p.gamma <= 1:
         raise ConfigError(f"ppo.gamma must lie in (0, 1], got {p.gamma}")

@@ -139,11 +139,12 @@ def parity(
     }
 
 
-def export_stage(cfg: Config) -> None:
-    """The DVC stage: models/vae.pt + models/policy.pt → the fp32 bundle, parity-checked, and its metrics."""
+def export_fp32(cfg: Config) -> dict:
+    """models (``paths.vae`` + ``paths.policy``) → the fp32 bundle in ``paths.onnx``/fp32, renamed into
+    place only after the parity check on real frames passed; its metrics (logged to the active run)."""
     import mlflow
 
-    from edgedrive import shards, tracking
+    from edgedrive import shards
 
     vae = load_vae(cfg.paths.vae)
     policy = load_policy(cfg.paths.policy)
@@ -162,32 +163,40 @@ def export_stage(cfg: Config) -> None:
     source = {"vae_sha256": sha256_file(Path(cfg.paths.vae)), "policy_sha256": sha256_file(Path(cfg.paths.policy))}
 
     out = bundle.bundle_dir(cfg.paths.onnx, "fp32")
+    with atomic.directory(out) as tmp:
+        export_encoder(vae, tmp / bundle.ENCODER_FILE, cfg.export.opset)
+        export_actor(actor, vae.latent_dim, tmp / bundle.ACTOR_FILE, cfg.export.opset)
+        diffs = parity(tmp, vae, actor, frames, nav)
+        log.info("parity on %d real frames: %s", len(frames), ", ".join(f"{k} {v:.3g}" for k, v in diffs.items()))
+        failed = [f"{k} = {v:.3g}" for k, v in diffs.items() if not v <= cfg.export.parity_atol]  # NaN fails
+        if failed:
+            raise StageError(
+                f"ONNX parity check failed: {', '.join(failed)} > export.parity_atol "
+                f"{cfg.export.parity_atol:g} on {len(frames)} frames from {cfg.paths.frames}"
+            )
+        manifest = bundle.write_manifest(tmp, "fp32", vae.latent_dim, image_shape, float(policy["eval_sigma"]), source)
+    metrics = {
+        **diffs,
+        "parity_frames": len(frames),
+        "parity_atol": cfg.export.parity_atol,
+        "opset": cfg.export.opset,
+        "encoder_bytes": manifest["files"][bundle.ENCODER_FILE]["bytes"],
+        "actor_bytes": manifest["files"][bundle.ACTOR_FILE]["bytes"],
+    }
+    mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+    mlflow.log_artifact(str(out / bundle.MANIFEST_FILE), artifact_path="fp32")
+    log.info("fp32 bundle in %s: encoder %d B, actor %d B", out, metrics["encoder_bytes"], metrics["actor_bytes"])
+    return metrics
+
+
+def export_stage(cfg: Config) -> None:
+    """The DVC stage: models/vae.pt + models/policy.pt → the fp32 bundle, parity-checked, and its metrics."""
+    import mlflow
+
+    from edgedrive import tracking
+
     metrics_json = Path(cfg.paths.metrics) / "export.json"
     with tracking.stage_run("export", cfg):
-        with atomic.directory(out) as tmp:  # renamed into place only after the parity check passed
-            export_encoder(vae, tmp / bundle.ENCODER_FILE, cfg.export.opset)
-            export_actor(actor, vae.latent_dim, tmp / bundle.ACTOR_FILE, cfg.export.opset)
-            diffs = parity(tmp, vae, actor, frames, nav)
-            log.info("parity on %d real frames: %s", len(frames), ", ".join(f"{k} {v:.3g}" for k, v in diffs.items()))
-            failed = [f"{k} = {v:.3g}" for k, v in diffs.items() if not v <= cfg.export.parity_atol]  # NaN fails
-            if failed:
-                raise StageError(
-                    f"ONNX parity check failed: {', '.join(failed)} > export.parity_atol "
-                    f"{cfg.export.parity_atol:g} on {len(frames)} frames from {cfg.paths.frames}"
-                )
-            manifest = bundle.write_manifest(
-                tmp, "fp32", vae.latent_dim, image_shape, float(policy["eval_sigma"]), source
-            )
-        metrics = {
-            **diffs,
-            "parity_frames": len(frames),
-            "parity_atol": cfg.export.parity_atol,
-            "opset": cfg.export.opset,
-            "encoder_bytes": manifest["files"][bundle.ENCODER_FILE]["bytes"],
-            "actor_bytes": manifest["files"][bundle.ACTOR_FILE]["bytes"],
-        }
+        metrics = export_fp32(cfg)
         atomic.write_json(metrics_json, metrics)
-        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
         mlflow.log_artifact(str(metrics_json))
-        mlflow.log_artifact(str(out / bundle.MANIFEST_FILE), artifact_path="fp32")
-    log.info("fp32 bundle in %s: encoder %d B, actor %d B", out, metrics["encoder_bytes"], metrics["actor_bytes"])

@@ -411,41 +411,49 @@ def history_csv(history: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def train_and_record(cfg: Config) -> dict:
+    """Train (resuming when a checkpoint matches), evaluate, and write the policy, its metrics, the
+    per-iteration CSV and the learning-curve PNG; log them to the active MLflow run. The metrics."""
+    import mlflow
+
+    start = time.perf_counter()
+    result = train(cfg)
+    seconds = time.perf_counter() - start
+    agent, state = result["agent"], result["state"]
+    encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
+    eval_sigma = cfg.ppo.sigma_min
+    episodes = evaluate(cfg, agent, encoder, cfg.ppo.eval_episodes, eval_sigma, seed=cfg.ppo.seed + 10**6)
+    history = state["history"]
+    fps = [r["frames_per_s"] for r in history[1:]] or [r["frames_per_s"] for r in history]
+    metrics = {
+        "frames": state["frames"],
+        "iterations": state["iteration"],
+        "episodes": state["episodes"],
+        "seconds": round(seconds, 1),
+        "frames_per_s_median": float(np.median(fps)) if fps else 0.0,
+        "final_sigma": float(agent.scale.sigma),
+        "eval_episodes": len(episodes),
+        "eval_sigma": eval_sigma,
+        "eval_distance_m_mean": float(np.mean([e["distance_m"] for e in episodes])),
+        "eval_reward_mean": float(np.mean([e["reward"] for e in episodes])),
+        "eval_completed": int(sum(e["completed"] for e in episodes)),
+        "eval_mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
+    }
+    plots = Path(cfg.paths.plots) / "train_ppo"
+    curves = Path(cfg.paths.reports) / "ppo_learning_curves.png"
+    atomic.write_text(plots / "iterations.csv", history_csv(history))
+    plot_history(history, curves)
+    save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
+    atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
+    mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
+    for artifact in (plots / "iterations.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
+        mlflow.log_artifact(str(artifact))
+    result["checkpoint"].unlink(missing_ok=True)  # finished: the next run starts afresh
+    log.info("train_ppo done: %s", metrics)
+    return metrics
+
+
 def train_ppo_stage(cfg: Config) -> None:
     """DVC stage ``train_ppo``."""
     with tracking.stage_run("train_ppo", cfg):
-        import mlflow
-
-        start = time.perf_counter()
-        result = train(cfg)
-        seconds = time.perf_counter() - start
-        agent, state = result["agent"], result["state"]
-        encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
-        eval_sigma = cfg.ppo.sigma_min
-        episodes = evaluate(cfg, agent, encoder, cfg.ppo.eval_episodes, eval_sigma, seed=cfg.ppo.seed + 10**6)
-        history = state["history"]
-        fps = [r["frames_per_s"] for r in history[1:]] or [r["frames_per_s"] for r in history]
-        metrics = {
-            "frames": state["frames"],
-            "iterations": state["iteration"],
-            "episodes": state["episodes"],
-            "seconds": round(seconds, 1),
-            "frames_per_s_median": float(np.median(fps)) if fps else 0.0,
-            "final_sigma": float(agent.scale.sigma),
-            "eval_episodes": len(episodes),
-            "eval_sigma": eval_sigma,
-            "eval_distance_m_mean": float(np.mean([e["distance_m"] for e in episodes])),
-            "eval_reward_mean": float(np.mean([e["reward"] for e in episodes])),
-            "eval_completed": int(sum(e["completed"] for e in episodes)),
-            "eval_mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
-        }
-        plots = Path(cfg.paths.plots) / "train_ppo"
-        atomic.write_text(plots / "iterations.csv", history_csv(history))
-        plot_history(history, Path(cfg.paths.reports) / "ppo_learning_curves.png")
-        save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
-        atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
-        mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
-        for artifact in (plots / "iterations.csv", Path(cfg.paths.reports) / "ppo_learning_curves.png", Path(cfg.paths.metrics) / "train_ppo.json"):
-            mlflow.log_artifact(str(artifact))
-        result["checkpoint"].unlink(missing_ok=True)  # finished: the next run starts afresh
-        log.info("train_ppo done: %s", metrics)
+        train_and_record(cfg)

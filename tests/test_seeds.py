@@ -1,0 +1,105 @@
+"""The training-seed study (edgedrive.seeds, seeds/dvc.yaml): known answers of its summaries, its
+per-seed config, and the real seed pipeline on the smoke config."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from edgedrive.compose import compose_params
+from edgedrive.config import ConfigError, from_dict
+from edgedrive.seeds import across_seeds, markdown_table, seed_config, seed_row
+
+from conftest import _dvc, _run
+
+
+def _ep(distance, reward, completed, collision, speed, offset):
+    return {"distance_m": distance, "reward": reward, "completed": completed, "collision": collision,
+            "speed_kmh": speed, "mean_abs_offset_m": offset}
+
+
+def test_seed_row_counts_and_means() -> None:
+    row = seed_row([_ep(500, 200, 1, 0, 24, 0.2), _ep(300, 100, 0, 1, 20, 0.4)])
+    assert row == {"episodes": 2.0, "completed": 1.0, "collisions": 1.0, "distance_m": 400.0, "reward": 150.0,
+                   "speed_kmh": 22.0, "mean_abs_offset_m": pytest.approx(0.3)}
+    with pytest.raises(ValueError):
+        seed_row([])
+
+
+def test_across_seeds_mean_and_sample_std() -> None:
+    rows = {s: seed_row([_ep(d, 0, c, 0, 20, 0.3)]) for s, (d, c) in enumerate([(400, 0), (500, 1), (600, 1)])}
+    summary = across_seeds(rows)
+    assert summary["distance_m"] == {"mean": 500.0, "std": pytest.approx(100.0)}  # ddof 1: sqrt(20000 / 2)
+    assert summary["completed"]["mean"] == pytest.approx(2 / 3)
+    assert summary["collisions"] == {"mean": 0.0, "std": 0.0}
+    assert math.isnan(across_seeds({0: rows[0]})["distance_m"]["std"])
+
+
+def test_markdown_table_has_a_column_per_seed_and_the_spread() -> None:
+    rows = {0: seed_row([_ep(500, 200, 1, 0, 24, 0.2)]), 2: seed_row([_ep(300, 100, 0, 1, 20, 0.4)])}
+    table = markdown_table(rows, across_seeds(rows))
+    assert "| | seed 0 | seed 2 | mean ± std |" in table
+    assert "| distance (m) | 500.00 | 300.00 | 400.00 ± 141.42 |" in table
+    assert "| route completed | 1 | 0 | 0.50 ± 0.71 |" in table
+
+
+def test_seed_config_moves_every_written_path_under_the_seed() -> None:
+    cfg = from_dict(compose_params([]))
+    scfg = seed_config(cfg, 2)
+    assert scfg.ppo.seed == 2 and cfg.ppo.seed == 0  # a copy
+    root = Path(cfg.paths.seeds) / "2"
+    for key in ("policy", "onnx", "ppo_checkpoint", "metrics", "plots", "reports"):
+        assert Path(getattr(scfg.paths, key)).is_relative_to(root), key
+    assert scfg.paths.vae == cfg.paths.vae and scfg.paths.frames == cfg.paths.frames  # the main pipeline's
+    with pytest.raises(ConfigError, match="not in seeds.extra"):
+        seed_config(cfg, 7)
+
+
+@pytest.mark.parametrize("extra", [[], [0, 1], [1, 1], [-1]])
+def test_seeds_extra_is_validated(extra) -> None:
+    with pytest.raises(ConfigError, match="seeds.extra"):
+        from_dict(compose_params([f"seeds.extra={extra}".replace(" ", "")]))
+
+
+@pytest.mark.slow
+def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
+    params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
+    extra = params["seeds"]["extra"]
+    proc = _dvc("repro", "seeds/dvc.yaml", cwd=smoke_repo)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    table = json.loads((smoke_repo / "metrics" / "seeds.json").read_text())
+    seeds = sorted(int(s) for s in table["seeds"])
+    assert seeds == sorted([params["ppo"]["seed"], *extra])
+    episodes = params["dataset"]["episodes"]
+    for seed in extra:
+        run = smoke_repo / params["paths"]["seeds"] / str(seed)
+        assert (run / "model" / "policy.pt").is_file()
+        assert (run / "model" / "onnx" / "fp32" / "manifest.json").is_file()
+        evaluated = json.loads((run / "metrics" / "eval.json").read_text())
+        assert evaluated["seed"] == seed and len(evaluated["episodes"]) == episodes
+        assert table["seeds"][str(seed)] == evaluated["row"]
+        assert (run / "plots" / "train_ppo" / "iterations.csv").is_file()
+    # the main seed's row is generate_dataset's own evaluation
+    main = json.loads((smoke_repo / "metrics" / "generate_dataset.json").read_text())
+    assert table["seeds"][str(params["ppo"]["seed"])]["completed"] == main["completed"]
+    assert set(table["across_seeds"]) == {"completed", "collisions", "distance_m", "reward", "speed_kmh", "mean_abs_offset_m"}
+    assert "mean ± std" in (smoke_repo / "reports" / "seeds.md").read_text()
+    assert (smoke_repo / "reports" / "seeds_learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    # MLflow holds the table
+    script = (
+        "import mlflow, json; mlflow.set_tracking_uri('sqlite:///mlflow.db');"
+        "r = mlflow.search_runs(experiment_names=['edgedrive'], filter_string=\"tags.stage = 'seeds_table'\", output_format='list');"
+        "print(json.dumps(r[0].data.metrics))"
+    )
+    out = _run([sys.executable, "-c", script], cwd=smoke_repo)
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads(out.stdout.strip().splitlines()[-1])
+    assert metrics["seeds/distance_m_mean"] == pytest.approx(table["across_seeds"]["distance_m"]["mean"])
+    # nothing left to do, and the main pipeline is untouched
+    again = _dvc("status", cwd=smoke_repo)
+    assert again.returncode == 0 and "up to date" in again.stdout, again.stdout
