@@ -155,6 +155,32 @@ stages:
       - ${paths.metrics}/pil.json:
           cache: false
 
+  pil_realtime:
+    cmd: python pipeline/pil_realtime.py
+    deps:
+      - pipeline/pil_realtime.py
+      - src/edgedrive/pil_realtime.py
+      - src/edgedrive/pil.py
+      - src/edgedrive/emulator.py
+      - src/edgedrive/edge
+      - src/edgedrive/sim
+      - ${paths.onnx}/fp32
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+      - ${paths.metrics}/generate_dataset.json
+      - ${paths.metrics}/pil.json
+    params:
+      - env
+      - edge
+      - pil
+      - dataset.seed
+    outs:
+      - ${paths.reports}/pil_realtime.md:
+          cache: false
+    metrics:
+      - ${paths.metrics}/pil_realtime.json:
+          cache: false
+
   gate:
     cmd: python pipeline/gate.py
     deps:

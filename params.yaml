@@ -116,6 +116,11 @@ pil:
   sigma: 0.2
   seed: 1234
   realtime_hz: 5.0
+  realtime_episodes: 3
+  realtime_rates_hz:
+  - 5.0
+  - 20.0
+  - 50.0
 gates:
   int8_rmse_max: 0.005
   emulated_inference_ms_max: 300.0

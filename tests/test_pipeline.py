@@ -20,7 +20,10 @@ from conftest import ROOT, _dvc, _run
 from edgedrive.compose import compose_params
 
 pytestmark = pytest.mark.slow
-STAGES = {"collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pil", "gate"}
+STAGES = {
+    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pil", "pil_realtime", "gate",
+}
+SEED_STAGES = {"train_seed", "seeds_table"}  # seeds/dvc.yaml (test_seeds.py) may have run in the same repo
 
 
 def test_repro_writes_every_declared_output(smoke_repo):
@@ -44,6 +47,8 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "metrics/quantize.json",
         "metrics/edge_eval.json",
         "metrics/pil.json",
+        "metrics/pil_realtime.json",
+        "reports/pil_realtime.md",
         "metrics/gate.json",
         "reports/gate.md",
         "dvc.lock",
@@ -57,6 +62,11 @@ def test_repro_writes_every_declared_output(smoke_repo):
     assert gate["passed"] and len(gate["verdicts"]) == 5
     edge_eval = json.loads((smoke_repo / "metrics/edge_eval.json").read_text())
     assert edge_eval["label"] == "emulated" and set(edge_eval["precisions"]) == {"fp32", "fp16", "int8"}
+    realtime = json.loads((smoke_repo / "metrics/pil_realtime.json").read_text())
+    assert [r["rate_hz"] for r in realtime["rates"]] == [50.0, 200.0]
+    for r in realtime["rates"]:
+        assert r["episodes"] == 1 and 0 <= r["deadline_misses"] <= r["steps"]
+        assert r["deadline_miss_rate"] == r["deadline_misses"] / r["steps"]
     # finished: the resumable checkpoint is gone, so the next run starts afresh
     assert not (smoke_repo / "checkpoints/ppo/last.pt").exists()
     rows = (smoke_repo / "plots/train_ppo/iterations.csv").read_text().splitlines()
@@ -70,7 +80,7 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     exp = client.get_experiment_by_name("edgedrive")
     runs = client.search_runs([exp.experiment_id])
     by_stage = {r.data.tags["stage"]: r for r in runs}
-    assert set(by_stage) == STAGES
+    assert STAGES <= set(by_stage) <= STAGES | SEED_STAGES
     for run in runs:
         assert run.data.tags["git_commit"]
         assert run.data.params["ppo.clip_epsilon"] == "0.2"

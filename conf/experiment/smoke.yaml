@@ -33,6 +33,8 @@ quantize:
   calibration_frames: 64
 pil:
   episodes: 3  # gates.runs medians need 3 runs
+  realtime_episodes: 1
+  realtime_rates_hz: [50.0, 200.0]  # seconds, not minutes, of wall clock per episode
 edge:
   latency_frames: 8
 seeds:

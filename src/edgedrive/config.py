@@ -266,6 +266,11 @@ class PilConfig:
     """Seed of the environment and of the edge's sampling."""
     realtime_hz: float
     """Policy rate of realtime mode (the deadline per step is 1/realtime_hz)."""
+    realtime_episodes: int
+    """Episodes per rate of the pil_realtime stage (the first ones of the dataset's seeds)."""
+    realtime_rates_hz: list[float]
+    """Wall-clock tick rates of the pil_realtime stage. The env's policy_frequency is the simulated rate:
+    ticking faster than it runs the simulated world faster than the wall clock (a tighter deadline)."""
 
 
 @dataclass
@@ -448,6 +453,13 @@ def validate(cfg: Config) -> Config:
             f"pil.episodes ({cfg.pil.episodes}) must be <= dataset.episodes ({cfg.dataset.episodes}): "
             "each PIL episode is compared with the host episode of the same seed"
         )
+    if not 1 <= cfg.pil.realtime_episodes <= cfg.dataset.episodes:
+        raise ConfigError(
+            f"pil.realtime_episodes must lie in [1, dataset.episodes = {cfg.dataset.episodes}], got {cfg.pil.realtime_episodes}"
+        )
+    rates = cfg.pil.realtime_rates_hz
+    if not rates or not all(math.isfinite(r) and r > 0 for r in rates) or len(set(rates)) != len(rates):
+        raise ConfigError(f"pil.realtime_rates_hz must be distinct rates > 0, got {rates}")
     if cfg.gates.runs < 3:
         raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
     seeds = cfg.seeds.extra
