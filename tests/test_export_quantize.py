@@ -12,6 +12,7 @@ from pathlib import Path
 import mlflow
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import pytest
 import torch
 
@@ -212,6 +213,35 @@ def test_int8_is_static_qdq(staged, name):
     assert not ops & {"ConvInteger", "MatMulInteger", "DynamicQuantizeLinear"}  # not quantize_dynamic
     int8_weights = [t for t in model.graph.initializer if t.data_type == onnx.TensorProto.INT8 and len(t.dims) >= 2]
     assert int8_weights
+
+
+def test_edge_actor_equals_the_trained_actor_on_the_state() -> None:
+    """The export graph's split first layer computes what ActorMean(StateBuilder(...)) computes."""
+    from edgedrive.agent import ActorMean, StateBuilder
+    from edgedrive.export import EdgeActor
+
+    torch.manual_seed(0)
+    actor, builder = ActorMean(100, [32, 16]).eval(), StateBuilder(1.5, [10.0, 1.0, 1.0, 3.0, 0.5])
+    latent, nav = torch.randn(64, 95) * 3, torch.randn(64, 5)
+    with torch.no_grad():
+        torch.testing.assert_close(EdgeActor(builder, actor)(latent, nav), actor(builder(latent, nav)), atol=1e-6, rtol=0)
+
+
+def test_int8_actor_quantizes_latent_and_nav_apart(staged):
+    """No Concat of latent and nav in the actor graph: each input gets its own INT8 scale."""
+    fp32 = onnx.load(str(onnx_root(staged) / "fp32" / "actor.onnx"))
+    assert "Concat" not in {n.op_type for n in fp32.graph.node}
+    int8 = onnx.load(str(onnx_root(staged) / "int8" / "actor.onnx"))
+    producer = {out: node for node in int8.graph.node for out in node.output}
+    scales = {init.name: onnx.numpy_helper.to_array(init) for init in int8.graph.initializer}
+    by_input = {}  # graph input → the scale its (clipped / scaled) value is quantized with
+    for node in int8.graph.node:
+        if node.op_type == "QuantizeLinear" and node.input[0] in producer:
+            source = producer[node.input[0]].input[0]  # Clip(latent) / Div(nav)
+            if source in ("latent", "nav"):
+                by_input[source] = float(scales[node.input[1]])
+    assert set(by_input) == {"latent", "nav"}
+    assert by_input["nav"] < by_input["latent"]  # the nav features get the finer scale
 
 
 @pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])

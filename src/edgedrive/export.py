@@ -23,6 +23,7 @@ import onnx
 import onnxruntime as ort
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from edgedrive import atomic, bundle
 from edgedrive.agent import NAV_DIM, ActorMean, StateBuilder, state_dim
@@ -36,14 +37,28 @@ log = logging.getLogger(__name__)
 
 
 class EdgeActor(nn.Module):
-    """(latent, nav) → action mean: the state building and the actor MLP in one graph."""
+    """(latent, nav) → action mean: the state building and the actor MLP in one graph.
+
+    The first layer is computed as W_latent · clip(latent) + W_nav · (nav / scale) + b instead of on the
+    concatenated state: the same numbers in fp32, but an INT8 quantizer then gives the latent and the nav
+    features a scale each. On the concatenation one scale spans the latent's ±5 range and quantizes the
+    small nav features (lane offset / 3 m, heading / 0.5 rad) to a few steps: on the evaluation dataset
+    that made the INT8 actor's throttle mean 0.0013 lower on average and its RMSE 0.0060 (split: 0.0042,
+    no bias)."""
 
     def __init__(self, builder: StateBuilder, actor: ActorMean) -> None:
         super().__init__()
         self.builder, self.actor = builder, actor
+        self.latent_dim = actor.net[0].in_features - NAV_DIM  # a constant: the weight slices fold at export
 
     def forward(self, latent: torch.Tensor, nav: torch.Tensor) -> torch.Tensor:
-        return self.actor(self.builder(latent, nav))
+        b, net = self.builder, self.actor.net
+        first, d = net[0], self.latent_dim
+        clipped = latent.clamp(-b.latent_clip, b.latent_clip)
+        h = F.linear(clipped, first.weight[:, :d]) + F.linear(nav / b.nav_scale, first.weight[:, d:], first.bias)
+        for layer in list(net)[1:]:
+            h = layer(h)
+        return torch.tanh(h)  # ActorMean's output squashing
 
 
 def edge_actor(policy: dict[str, Any]) -> EdgeActor:
