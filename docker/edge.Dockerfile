@@ -15,7 +15,9 @@
 #   python -m edgedrive.emulator cpuinfo > /tmp/pi4-cpuinfo
 #   docker run ... -v /tmp/pi4-cpuinfo:/proc/cpuinfo:ro ...
 ARG BASE_IMAGE=python:3.11-slim-bookworm
-FROM --platform=linux/arm64 ${BASE_IMAGE}
+# The platform comes from the build (`--platform linux/arm64`), not from FROM, so one file serves both a
+# cross build here and a native build on a Pi.
+FROM ${BASE_IMAGE}
 
 ARG EDGE_PORT=7000
 
@@ -34,7 +36,8 @@ RUN mkdir -p /opt/edgedrive/edgedrive /models && touch /opt/edgedrive/edgedrive/
 COPY src/edgedrive/edge /opt/edgedrive/edgedrive/edge
 
 RUN useradd --system --no-create-home --uid 10001 edge
-USER edge
+# numeric, so a host without this user in /etc/passwd still resolves it
+USER 10001
 WORKDIR /opt/edgedrive
 
 EXPOSE ${EDGE_PORT}
