@@ -95,8 +95,10 @@ dataset:
 quantize:
   calibration_frames: 512
   per_channel: true
-  calibrate_method: MinMax
+  calibrate_method: Percentile
   seed: 0
+  float_output_layer:
+  - actor
 edge:
   runtime: rootfs
   host: 127.0.0.1

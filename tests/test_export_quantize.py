@@ -244,6 +244,22 @@ def test_int8_actor_quantizes_latent_and_nav_apart(staged):
     assert by_input["nav"] < by_input["latent"]  # the nav features get the finer scale
 
 
+def test_int8_actor_keeps_its_output_layer_float(staged):
+    """quantize.float_output_layer = [actor]: the last Gemm reads float weights, the others INT8 ones."""
+    from edgedrive.quantize import output_layer
+
+    cfg: Config = staged["cfg"]
+    assert cfg.quantize.float_output_layer == ["actor"]
+    model = onnx.load(str(onnx_root(staged) / "int8" / "actor.onnx"))
+    dequantized = {n.output[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    gemms = [n for n in model.graph.node if n.op_type in ("Gemm", "MatMul")]
+    assert gemms[-1].name == output_layer(model)
+    assert not set(gemms[-1].input[1:2]) & dequantized  # float weights
+    assert all(set(g.input[1:2]) & dequantized for g in gemms[:-1])  # INT8 weights
+    metrics = json.loads((Path(cfg.paths.metrics) / "quantize.json").read_text())
+    assert metrics["int8_float_nodes"] == {"encoder.onnx": [], "actor.onnx": [gemms[-1].name]}
+
+
 @pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])
 def test_fp16_stores_half_floats_and_keeps_the_io(staged, name):
     model = onnx.load(str(onnx_root(staged) / "fp16" / name))

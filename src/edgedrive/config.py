@@ -220,6 +220,8 @@ class QuantizeConfig:
     """MinMax, Entropy or Percentile."""
     seed: int
     """Seed of the calibration frame choice."""
+    float_output_layer: list[str]
+    """Models (encoder, actor) whose last Gemm/MatMul layer stays float in the INT8 graph."""
 
 
 @dataclass
@@ -433,6 +435,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {cfg.vae.val_fraction}")
     if len(cfg.vae.channels) != 4 or min(cfg.vae.channels) <= 0:
         raise ConfigError(f"vae.channels must be 4 positive widths, got {cfg.vae.channels}")
+    if not set(cfg.quantize.float_output_layer) <= {"encoder", "actor"}:
+        raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {cfg.quantize.float_output_layer}")
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
     if cfg.vae.kl_weight < 0:

@@ -82,14 +82,26 @@ def convert_fp16(src: Path, dst: Path) -> None:
     ort_session(dst)  # raises if onnxruntime cannot place a kernel
 
 
+def output_layer(model: onnx.ModelProto) -> str:
+    """The name of the graph's last Gemm / MatMul node (nodes are in topological order): the layer that
+    produces the output, before any squashing."""
+    names = [n.name for n in model.graph.node if n.op_type in ("Gemm", "MatMul")]
+    if not names:
+        raise StageError("the model has no Gemm or MatMul layer to keep in float")
+    return names[-1]
+
+
 def quantize_int8(
-    src: Path, dst: Path, calibration: dict[str, np.ndarray], per_channel: bool, method: str
-) -> None:
+    src: Path, dst: Path, calibration: dict[str, np.ndarray], per_channel: bool, method: str,
+    float_output_layer: bool = False,
+) -> list[str]:
     """Static QDQ int8, calibrated on ``calibration`` (input name → array), after onnxruntime's
-    pre-processing (symbolic shape inference + graph optimisation), as its quantizer recommends."""
+    pre-processing (symbolic shape inference + graph optimisation), as its quantizer recommends. With
+    ``float_output_layer`` the last Gemm / MatMul stays float. The names of the nodes kept float."""
     with tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
         pre = Path(work) / src.name
         quant_pre_process(str(src), str(pre))
+        excluded = [output_layer(onnx.load(str(pre)))] if float_output_layer else []
         quantize_static(
             str(pre),
             str(dst),
@@ -100,9 +112,11 @@ def quantize_int8(
             activation_type=ACTIVATION_TYPE,
             weight_type=WEIGHT_TYPE,
             calibrate_method=CALIBRATION_METHODS[method],
+            nodes_to_exclude=excluded,
         )
     onnx.checker.check_model(str(dst))
     ort_session(dst)
+    return excluded
 
 
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -151,9 +165,13 @@ def quantize_stage(cfg: Config) -> None:
     metrics_json = Path(cfg.paths.metrics) / "quantize.json"
     with tracking.stage_run("quantize", cfg):
         with _bundle_dirs(cfg.paths.onnx, ("fp16", "int8")) as tmp:
+            kept_float: dict[str, list[str]] = {}
             for name in bundle.FILES:
                 convert_fp16(fp32 / name, tmp["fp16"] / name)
-                quantize_int8(fp32 / name, tmp["int8"] / name, calibration[name], q.per_channel, q.calibrate_method)
+                kept_float[name] = quantize_int8(
+                    fp32 / name, tmp["int8"] / name, calibration[name], q.per_channel, q.calibrate_method,
+                    float_output_layer=name.removesuffix(".onnx") in q.float_output_layer,
+                )
             manifests = {"fp32": manifest}
             sanity: dict[str, dict[str, float]] = {}
             for precision, directory in tmp.items():
@@ -176,6 +194,7 @@ def quantize_stage(cfg: Config) -> None:
             "calibration_frames": len(frames),
             "calibrate_method": q.calibrate_method,
             "per_channel": q.per_channel,
+            "int8_float_nodes": kept_float,
             "activation_type": ACTIVATION_TYPE.name,
             "weight_type": WEIGHT_TYPE.name,
         }
