@@ -125,8 +125,8 @@ pil:
   - 50.0
 gates:
   int8_rmse_max: 0.005
-  emulated_inference_ms_max: 300.0
-  loop_latency_ms_max: 500.0
+  emulated_inference_ms_max: 45.0
+  loop_latency_ms_max: 70.0
   comm_ms_max: 12.0
   distance_ratio_min: 0.98
   runs: 3
