@@ -14,8 +14,8 @@ def _report(rows, distance_ratio=0.5, reward_ratio=0.25):
 
 
 ROWS = [
-    {"steps": 100, "deadline_misses": 10, "distance_m": 200.0, "reward": 50.0, "completed": 0},
-    {"steps": 300, "deadline_misses": 0, "distance_m": 500.0, "reward": 150.0, "completed": 1},
+    {"steps": 100, "deadline_misses": 10, "distance_m": 200.0, "reward": 50.0, "completed": 0, "outcome": "off_lane"},
+    {"steps": 300, "deadline_misses": 0, "distance_m": 500.0, "reward": 150.0, "completed": 1, "outcome": "route_complete"},
 ]
 
 
@@ -25,6 +25,7 @@ def test_summarise_rate_counts_misses_over_all_steps() -> None:
     assert row["deadline_ms"] == 50.0 and row["speedup_vs_wall_clock"] == 4.0
     assert row["steps"] == 400 and row["deadline_misses"] == 10 and row["deadline_miss_rate"] == 0.025
     assert row["distance_m"] == 350.0 and row["reward"] == 100.0 and row["completed"] == 1
+    assert row["outcomes"] == {"off_lane": 1, "route_complete": 1}
     assert row["distance_ratio_vs_host"] == 0.5 and row["reward_ratio_vs_host"] == 0.25
     assert row["distance_ratio_vs_lockstep"] == pytest.approx(350.0 / 350.0)  # the same two episodes
 

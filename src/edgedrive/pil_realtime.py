@@ -52,6 +52,7 @@ def summarise_rate(report: dict, hz: float, policy_hz: float, lockstep_rows: lis
         "distance_m": float(np.mean([r["distance_m"] for r in rows])),
         "reward": float(np.mean([r["reward"] for r in rows])),
         "completed": int(sum(int(r["completed"]) for r in rows)),
+        "outcomes": {o: sum(r["outcome"] == o for r in rows) for o in sorted({r["outcome"] for r in rows})},
         "distance_ratio_vs_host": report["distance_ratio"],
         "reward_ratio_vs_host": report["reward_ratio"],
         "round_trip_ms_median": report["latency"].get("round_trip_ms_median", float("nan")),
@@ -101,7 +102,11 @@ def pil_realtime_stage(cfg: Config) -> None:
             rates.append(row)
             log.info("%g Hz: %s", hz, {k: row[k] for k in ("deadline_misses", "steps", "distance_m", "distance_ratio_vs_host")})
             mlflow.log_metrics(
-                {f"pil_realtime_{label}/{rate_label(hz)}/{k}": float(v) for k, v in row.items() if np.isfinite(float(v))}
+                {
+                    f"pil_realtime_{label}/{rate_label(hz)}/{k}": float(v)
+                    for k, v in row.items()
+                    if isinstance(v, (int, float)) and np.isfinite(float(v))
+                }
             )
         result = {"precision": cfg.pil.precision, "runtime": cfg.edge.runtime, "label": label, "rates": rates}
         path = Path(cfg.paths.metrics) / "pil_realtime.json"
