@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -20,7 +21,22 @@ def _run(args, cwd, timeout=900, env=None):
 
 
 def _dvc(*args, cwd):
-    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd)
+    """DVC in ``cwd`` with the stages logging to that repository's own store (the embedded default)."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd, env=env)
+
+
+@pytest.fixture(autouse=True)
+def _restore_tracking_uri():
+    """MLflow 3's ``mlflow.set_tracking_uri`` also sets MLFLOW_TRACKING_URI in ``os.environ``: a test that
+    calls it in-process (a stage or benchmark run in the test's process) would point every later
+    subprocess at its temporary store. Put the variable back as it was after every test."""
+    before = os.environ.get("MLFLOW_TRACKING_URI")
+    yield
+    if before is None:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+    else:
+        os.environ["MLFLOW_TRACKING_URI"] = before
 
 
 @pytest.fixture(scope="session")
