@@ -48,19 +48,40 @@ def episode_summary(env: DriveEnv, info: dict, rewards: list, speeds: list, offs
     }
 
 
+@dataclass
+class StepLog:
+    """What every evaluation episode records per env step, whoever chose the action (a local policy, the
+    edge in lock-step, or the edge against a deadline): reward, speed and |lane offset|."""
+
+    rewards: list[float] = field(default_factory=list)
+    speeds: list[float] = field(default_factory=list)
+    offsets: list[float] = field(default_factory=list)
+
+    def step(self, env: DriveEnv, action: np.ndarray) -> tuple[dict, dict, bool]:
+        """Apply ``action``; record the step; (observation, info, episode over)."""
+        obs, reward, terminated, truncated, info = env.step(action)
+        self.rewards.append(reward)
+        self.speeds.append(info["speed_kmh"])
+        self.offsets.append(abs(float(obs["nav"][3])))
+        return obs, info, terminated or truncated
+
+    def summary(self, env: DriveEnv, info: dict) -> dict:
+        return episode_summary(env, info, self.rewards, self.speeds, self.offsets)
+
+
 def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -> Episode:
     """Run one episode from the route's start (``env`` in evaluation mode)."""
     obs, info = env.reset(seed=seed)
-    pixels, navs, means, actions, rewards, speeds, offsets = [], [], [], [], [], [], []
+    pixels, navs, means, actions = [], [], [], []
+    record = StepLog()
     timings: dict[str, list[float]] = {}
     wall = time.perf_counter()
     done = False
-    steps = 0
     while not done:
         try:
             action, mean, times = policy(obs["pixels"], obs["nav"])
         except Exception as exc:  # the caller decides whether this is fatal; the episode is not
-            raise EpisodeAborted(f"{type(exc).__name__}: {exc}", steps) from exc
+            raise EpisodeAborted(f"{type(exc).__name__}: {exc}", len(record.rewards)) from exc
         if keep_frames:
             pixels.append(obs["pixels"])
         navs.append(obs["nav"])
@@ -68,23 +89,18 @@ def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -
         actions.append(np.asarray(action, np.float32))
         for key, value in times.items():
             timings.setdefault(key, []).append(value)
-        obs, reward, terminated, truncated, info = env.step(action)
-        rewards.append(reward)
-        speeds.append(info["speed_kmh"])
-        offsets.append(abs(float(obs["nav"][3])))
-        steps += 1
-        done = terminated or truncated
+        obs, info, done = record.step(env, action)
     wall = time.perf_counter() - wall
     arrays = {
         "nav": np.asarray(navs, np.float32),
         "mean": np.asarray(means, np.float32),
         "action": np.asarray(actions, np.float32),
-        "reward": np.asarray(rewards, np.float32),
+        "reward": np.asarray(record.rewards, np.float32),
         **{f"{k}_s": np.asarray(v, np.float64) for k, v in timings.items()},
     }
     if keep_frames:
         arrays["pixels"] = np.asarray(pixels, np.uint8)
-    summary = episode_summary(env, info, rewards, speeds, offsets)
+    summary = record.summary(env, info)
     summary["wall_time_s"] = wall
     for key, values in timings.items():
         summary[f"{key}_ms"] = float(np.mean(values) * 1e3)

@@ -257,14 +257,14 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int):
     """One episode in real-time mode: the simulator ticks every 1/hz s of wall-clock time; at most one
     request is in flight; an answer that has not arrived by the tick's deadline leaves the previous
     action applied (a miss) and is used at a later tick when it arrives."""
-    from edgedrive.episodes import Episode, episode_summary
+    from edgedrive.episodes import Episode, StepLog
 
     period = 1.0 / hz
     obs, info = env.reset(seed=seed)
     action = np.zeros(2, np.float32)
     in_flight: int | None = None
-    misses = steps = 0
-    rewards, speeds, offsets, latencies = [], [], [], []
+    misses = 0
+    record, latencies = StepLog(), []
     done = False
     tick = time.perf_counter()
     while not done:
@@ -279,25 +279,20 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int):
             latencies.append(reply.round_trip_s)
         else:
             misses += 1
-        obs, reward, terminated, truncated, info = env.step(action)
-        rewards.append(reward)
-        speeds.append(info["speed_kmh"])
-        offsets.append(abs(float(obs["nav"][3])))
-        steps += 1
-        done = terminated or truncated
+        obs, info, done = record.step(env, action)
         tick = deadline
         pause = tick - time.perf_counter()
         if pause > 0:
             time.sleep(pause)
     if in_flight is not None:  # let the last answer land so the connection stays in sync
         client.receive()
-    summary = episode_summary(env, info, rewards, speeds, offsets)
+    summary = record.summary(env, info)
     summary.update(
         deadline_misses=misses,
-        deadline_miss_rate=misses / max(steps, 1),
+        deadline_miss_rate=misses / max(len(record.rewards), 1),
         round_trip_ms=float(np.mean(latencies) * 1e3) if latencies else float("nan"),
     )
-    return Episode({"reward": np.asarray(rewards, np.float32), "round_trip_s": np.asarray(latencies, np.float64)}, summary)
+    return Episode({"reward": np.asarray(record.rewards, np.float32), "round_trip_s": np.asarray(latencies, np.float64)}, summary)
 
 
 TABLE_57 = ["sim_time_s", "reward", "distance_m", "loop_ms", "comm_ms", "edge_compute_ms", "serialise_ms", "speed_kmh", "completed"]
