@@ -381,24 +381,36 @@ def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sig
     return results
 
 
-def plot_history(history: list[dict], path: Path) -> None:
+CURVES = (("episode_reward", "episode reward"), ("episode_distance", "distance (m)"), ("sigma", "σ"))
+"""The learning curves: each of these per training episode."""
+
+
+def plot_curves(series: dict[str, list[dict]], path: Path) -> None:
+    """The learning curves of one or more trainings (label → per-iteration rows) on shared axes, as PNG.
+    A row without a key (no episode ended in that iteration) adds no point to that curve."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [("episode_reward", "episode reward"), ("episode_distance", "distance (m)"), ("sigma", "σ")]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3))
-    for ax, (key, label) in zip(axes, keys):
-        xs = [r["episodes"] for r in history if key in r]
-        ys = [r[key] for r in history if key in r]
-        ax.plot(xs, ys)
-        ax.set_xlabel("episodes")
-        ax.set_ylabel(label)
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3))
+    for label, history in series.items():
+        for ax, (key, name) in zip(axes, CURVES):
+            xs = [r["episodes"] for r in history if key in r]
+            ys = [r[key] for r in history if key in r]
+            ax.plot(xs, ys, label=label)
+            ax.set_xlabel("episodes")
+            ax.set_ylabel(name)
+    if len(series) > 1:
+        axes[0].legend()
     fig.tight_layout()
     with atomic.target(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    plot_curves({"": history}, path)
 
 
 CSV_COLUMNS = ("iteration", "frames", "episodes", "sigma", "episode_reward", "episode_distance", "lane_deviation", "frames_per_s")

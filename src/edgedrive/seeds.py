@@ -164,36 +164,29 @@ def read_rows(cfg: Config) -> dict[int, dict[str, float]]:
     return rows
 
 
-def plot_curves(cfg: Config, path: Path) -> None:
-    """Reward, distance and σ per training episode, every seed on the same axes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def read_curves(cfg: Config) -> dict[str, list[dict]]:
+    """Every seed's per-iteration rows (train_ppo's CSV), empty and NaN cells left out."""
+    from edgedrive.ppo import CSV_COLUMNS
 
     csvs = {cfg.ppo.seed: Path(cfg.paths.plots) / "train_ppo" / "iterations.csv"}
     csvs.update({s: seed_dir(cfg, s) / "plots" / "train_ppo" / "iterations.csv" for s in cfg.seeds.extra})
-    keys = [("episode_reward", "episode reward"), ("episode_distance", "distance (m)"), ("sigma", "σ")]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3))
+    series = {}
     for seed, csv_path in sorted(csvs.items()):
         if not csv_path.is_file():
             raise FileNotFoundError(f"seed {seed}: learning curve {csv_path} not found")
         with csv_path.open() as fh:
-            rows = list(csv.DictReader(fh))
-        for ax, (key, label) in zip(axes, keys):
-            pts = [(float(r["episodes"]), float(r[key])) for r in rows if r.get(key) not in ("", None)]
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], label=f"seed {seed}")
-            ax.set_xlabel("episodes")
-            ax.set_ylabel(label)
-    axes[0].legend()
-    fig.tight_layout()
-    with atomic.target(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+            rows = [
+                {k: float(v) for k, v in r.items() if k in CSV_COLUMNS and v not in ("", None) and not math.isnan(float(v))}
+                for r in csv.DictReader(fh)
+            ]
+        series[f"seed {seed}"] = rows
+    return series
 
 
 def seeds_table_stage(cfg: Config) -> None:
     """DVC stage ``seeds_table``."""
+    from edgedrive.ppo import plot_curves
+
     rows = read_rows(cfg)
     summary = across_seeds(rows)
     table = markdown_table(rows, summary)
@@ -205,7 +198,7 @@ def seeds_table_stage(cfg: Config) -> None:
         curves = Path(cfg.paths.reports) / "seeds_learning_curves.png"
         atomic.write_json(metrics_path, {"seeds": {str(s): r for s, r in sorted(rows.items())}, "across_seeds": summary})
         atomic.write_text(report, table)
-        plot_curves(cfg, curves)
+        plot_curves(read_curves(cfg), curves)
         mlflow.log_metrics({f"seeds/{k}_{stat}": v for k, m in summary.items() for stat, v in m.items() if math.isfinite(v)})
         mlflow.log_metrics({f"seed{s}/{k}": v for s, r in rows.items() for k, v in r.items()})
         for artifact in (metrics_path, report, curves):
