@@ -8,6 +8,7 @@ import json
 import logging
 import platform
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,20 @@ def host_policy(bundle_dir: Path, sigma: float, seed: int, threads: int = 1):
     return act
 
 
+def evaluation_episodes(cfg: Config, bundle_dir: Path, keep_frames: bool) -> Iterator[tuple[int, Episode]]:
+    """The evaluation episodes (``dataset.episodes`` from the route's start, episode k on seed
+    ``dataset.seed + k``, sampling with ``dataset.sigma``) driven by the bundle on host onnxruntime. One
+    definition for generate_dataset and for anything compared with it (the seed study)."""
+    d = cfg.dataset
+    policy = host_policy(bundle_dir, d.sigma, d.seed)
+    env = DriveEnv(cfg.env, training=False)
+    try:
+        for ep in range(d.episodes):
+            yield ep, drive_episode(env, policy, seed=d.seed + ep, keep_frames=keep_frames)
+    finally:
+        env.close()
+
+
 def write_episode(directory: Path, index: int, episode: Episode) -> dict:
     name = f"episode-{index:03d}.npz"
     with atomic.target(directory / name, suffix=".npz") as tmp:
@@ -79,13 +94,10 @@ def generate_dataset_stage(cfg: Config) -> None:
     with tracking.stage_run("generate_dataset", cfg):
         import mlflow
 
-        policy = host_policy(bundle_dir, d.sigma, d.seed)
-        env = DriveEnv(cfg.env, training=False)
         rows = []
         with atomic.directory(cfg.paths.dataset) as tmp:
             entries = []
-            for ep in range(d.episodes):
-                episode = drive_episode(env, policy, seed=d.seed + ep, keep_frames=True)
+            for ep, episode in evaluation_episodes(cfg, bundle_dir, keep_frames=True):
                 entry = write_episode(tmp, ep, episode)
                 entry["sha256"] = sha256_file(tmp / entry["file"])
                 entries.append(entry)
@@ -106,7 +118,6 @@ def generate_dataset_stage(cfg: Config) -> None:
                     "host_machine": platform.machine(),
                 },
             )
-        env.close()
         means = table_means(rows, TABLE_56)
         metrics = {
             "episodes": rows,

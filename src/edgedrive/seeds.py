@@ -104,22 +104,13 @@ def markdown_table(rows: dict[int, dict[str, float]], summary: dict[str, dict[st
 def evaluate_bundle(cfg: Config, bundle_dir: Path) -> list[dict]:
     """generate_dataset's episodes (same seeds, σ, episode count) with the bundle in ``bundle_dir``;
     the per-episode rows only."""
-    from edgedrive.dataset import host_policy
-    from edgedrive.episodes import drive_episode
-    from edgedrive.sim.env import DriveEnv
+    from edgedrive.dataset import evaluation_episodes
 
-    d = cfg.dataset
-    policy = host_policy(bundle_dir, d.sigma, d.seed)
-    env = DriveEnv(cfg.env, training=False)
-    try:
-        rows = []
-        for ep in range(d.episodes):
-            episode = drive_episode(env, policy, seed=d.seed + ep, keep_frames=False)
-            rows.append({"episode": ep, **episode.summary})
-            log.info("episode %d: %s", ep, {k: rows[-1][k] for k in ("distance_m", "reward", "outcome", "steps")})
-        return rows
-    finally:
-        env.close()
+    rows = []
+    for ep, episode in evaluation_episodes(cfg, bundle_dir, keep_frames=False):
+        rows.append({"episode": ep, **episode.summary})
+        log.info("episode %d: %s", ep, {k: rows[-1][k] for k in ("distance_m", "reward", "outcome", "steps")})
+    return rows
 
 
 def train_seed_stage(cfg: Config, seed: int) -> None:
