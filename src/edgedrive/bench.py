@@ -170,25 +170,35 @@ def fps_figures(history: list[dict], seconds_total: float) -> dict[str, float]:
     }
 
 
-def bench_ppo(cfg: Config, num_workers: int) -> dict[str, float]:
-    """Train ``cfg`` (a :func:`ppo_config`) in a nested MLflow run; its frames/s figures."""
+def timed_train(cfg: Config, run_name: str, part: str) -> tuple[dict, dict[str, float]]:
+    """``edgedrive.ppo.train`` on ``cfg`` (a :func:`ppo_config`) in a nested MLflow run: its result and
+    its frames/s figures (:func:`fps_figures`) with the share of the cores it got."""
     import mlflow
 
     from edgedrive.ppo import train
 
     threads = torch.get_num_threads()  # train() and the in-process collector's env set it; put it back
-    name = f"ppo_{num_workers}_worker{'s' if num_workers > 1 else ''}"
     try:
-        with mlflow.start_run(run_name=f"bench/{name}", nested=True, tags={"bench_part": name}):
+        with mlflow.start_run(run_name=run_name, nested=True, tags={"bench_part": part}):
             cpu0, t0 = _cpu_seconds(), time.perf_counter()
             result = train(cfg)
             seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
     finally:
         torch.set_num_threads(threads)
     figures = fps_figures(result["state"]["history"], seconds)
-    # How much of the machine the training got: on a shared machine a low share explains a low figure.
-    figures["cpu_share"] = cpu / (seconds * len(os.sched_getaffinity(0)))
-    return figures
+    figures["cpu_share"] = cpu_share(cpu, seconds)
+    return result, figures
+
+
+def bench_ppo(cfg: Config, num_workers: int) -> dict[str, float]:
+    """Train ``cfg`` (a :func:`ppo_config`) in a nested MLflow run; its frames/s figures."""
+    name = f"ppo_{num_workers}_worker{'s' if num_workers > 1 else ''}"
+    return timed_train(cfg, f"bench/{name}", name)[1]
+
+
+def cpu_share(cpu_seconds: float, wall_seconds: float) -> float:
+    """How much of the machine a run got: on a shared machine a low share explains a low figure."""
+    return cpu_seconds / (wall_seconds * len(os.sched_getaffinity(0)))
 
 
 def _cpu_seconds() -> float:

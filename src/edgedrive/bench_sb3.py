@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from edgedrive import tracking
-from edgedrive.bench import _cpu_seconds, fps_figures, ppo_config, prepare_vae
+from edgedrive.bench import _cpu_seconds, cpu_share, ppo_config, prepare_vae, timed_train
 from edgedrive.compose import compose_params
 from edgedrive.config import Config, ConfigError, from_dict
 
@@ -61,20 +61,8 @@ def late_reward(ends: Sequence[tuple[float, float, float]], total_frames: int, s
 # ---- ours ----------------------------------------------------------------------------------------
 def run_ours(cfg: Config) -> dict[str, float]:
     """``edgedrive.ppo.train`` on ``cfg`` (a :func:`edgedrive.bench.ppo_config`), in a nested run."""
-    import mlflow
-
-    from edgedrive.ppo import train
-
-    threads = torch.get_num_threads()
-    try:
-        with mlflow.start_run(run_name="bench_sb3/torchrl", nested=True, tags={"bench_part": "torchrl"}):
-            cpu0, t0 = _cpu_seconds(), time.perf_counter()
-            result = train(cfg)
-            seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
-    finally:
-        torch.set_num_threads(threads)
+    result, fps = timed_train(cfg, "bench_sb3/torchrl", "torchrl")
     history = result["state"]["history"]
-    fps = fps_figures(history, seconds)
     ends = [(r["frames"], r["episode_reward"], r["episodes_ended"]) for r in history if "episode_reward" in r]
     return {
         "fps": fps["fps"],
@@ -82,7 +70,7 @@ def run_ours(cfg: Config) -> dict[str, float]:
         "frames": float(result["state"]["frames"]),
         "episodes": float(result["state"]["episodes"]),
         "late_reward": late_reward(ends, cfg.ppo.total_frames),
-        "cpu_share": cpu / (seconds * len(os.sched_getaffinity(0))),
+        "cpu_share": fps["cpu_share"],
     }
 
 
@@ -171,7 +159,7 @@ def run_sb3(cfg: Config) -> dict[str, float]:
         "frames": frames,
         "episodes": float(len(timeline.ends)),
         "late_reward": late_reward(timeline.ends, p.total_frames),
-        "cpu_share": cpu / (seconds * len(os.sched_getaffinity(0))),
+        "cpu_share": cpu_share(cpu, seconds),
     }
 
 
