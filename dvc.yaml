@@ -22,6 +22,8 @@ stages:
     deps:
       - pipeline/train_vae.py
       - src/edgedrive/vae.py
+      - src/edgedrive/class_weights.py
+      - src/edgedrive/sim/palette.py
       - ${paths.frames}
     params:
       - vae

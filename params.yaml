@@ -35,7 +35,7 @@ collect:
   steer_noise: 0.15
 vae:
   latent_dim: 95
-  epochs: 10
+  epochs: 20
   batch_size: 64
   lr: 0.0001
   kl_weight: 1.0
@@ -49,8 +49,9 @@ vae:
   - 64
   - 128
   hidden: 512
+  class_weight_power: 0.5
 ppo:
-  total_frames: 300000
+  total_frames: 400000
   frames_per_batch: 2048
   num_workers: 2
   ppo_epochs: 4

@@ -218,3 +218,37 @@ def test_train_vae_frames_of_the_wrong_size(smoke_params, tmp_path, monkeypatch)
     with pytest.raises(StageError, match="40x80"):
         train_vae_stage(cfg)
     assert not Path(cfg.paths.vae).exists()
+
+
+def palette_frames(n: int, seed: int = 0) -> np.ndarray:
+    """Semantic frames: off-road with a road band, a lane marking and one small car at random places."""
+    from edgedrive.sim.palette import LANE_MARKING, OFF_ROAD, ROAD, VEHICLE
+
+    rng = np.random.default_rng(seed)
+    f = np.empty((n, H, W, 3), np.uint8)
+    f[:] = OFF_ROAD
+    for i in range(n):
+        top = int(rng.integers(10, H - 30))
+        f[i, top : top + 20] = ROAD
+        f[i, top + 10, ::4] = LANE_MARKING
+        col = int(rng.integers(0, W - 6))
+        f[i, top + 2 : top + 5, col : col + 6] = VEHICLE
+    return f
+
+
+def test_train_vae_stage_weights_rare_classes_and_reports_their_error(smoke_params, tmp_path, monkeypatch):
+    cfg = stage_config(smoke_params, tmp_path, monkeypatch)
+    assert cfg.vae.class_weight_power > 0
+    write_frames(Path(cfg.paths.frames), palette_frames(64))
+    train_vae_stage(cfg)
+    m = json.loads((tmp_path / "metrics" / "train_vae.json").read_text())
+    assert m["pixel_weight_vehicle"] > m["pixel_weight_lane_marking"] > m["pixel_weight_road"] > m["pixel_weight_off_road"]
+    assert m["pixel_share_ego"] == 0.0 and "val_mse_ego" not in m  # absent class: no error to report
+    for name in ("off_road", "road", "lane_marking", "vehicle"):
+        assert 0.0 <= m[f"val_mse_{name}"] <= 1.0
+    shares = sum(m[f"pixel_share_{n}"] for n in ("off_road", "road", "lane_marking", "ego", "vehicle"))
+    assert shares == pytest.approx(1.0)
+    weighted_mean = sum(
+        m[f"pixel_share_{n}"] * m[f"pixel_weight_{n}"] for n in ("off_road", "road", "lane_marking", "vehicle")
+    )
+    assert weighted_mean == pytest.approx(1.0)

@@ -1,4 +1,6 @@
-total_frames: 300000
+# 400k frames: at 300k the lane offset was still falling on all three seeds; at the measured 278
+# frames/s this is about 24 min, inside train_ppo's 30 min budget.
+total_frames: 400000
 frames_per_batch: 2048
 num_workers: 2
 ppo_epochs: 4

@@ -1,4 +1,5 @@
-# The thesis's encoder widths (32-64-128-256 channels, 1024 hidden). Select with `vae=thesis`.
+# The thesis's VAE as it was: its encoder widths (32-64-128-256 channels, 1024 hidden), 10 epochs and
+# plain MSE (no class weighting). Select with `vae=thesis`.
 latent_dim: 95
 epochs: 10
 batch_size: 64
@@ -10,3 +11,4 @@ num_threads: 2
 grid_images: 8
 channels: [32, 64, 128, 256]
 hidden: 1024
+class_weight_power: 0.0

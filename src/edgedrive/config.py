@@ -130,6 +130,8 @@ class VaeConfig:
     """Encoder conv widths (4 stride-2 layers; the thesis: 32, 64, 128, 256); the decoder mirrors them."""
     hidden: int
     """Width of the encoder's fully connected layer before the latent heads (the thesis: 1024)."""
+    class_weight_power: float
+    """Pixel weight ∝ class frequency ** -power in the reconstruction loss (0: the thesis's plain MSE)."""
 
 
 @dataclass

@@ -22,7 +22,9 @@ import torch
 from torch import nn
 
 from edgedrive import atomic
+from edgedrive.class_weights import class_frequencies, class_weights, colour_codes, per_class_squared_error, pixel_weights
 from edgedrive.config import Config
+from edgedrive.sim.palette import CLASSES
 from edgedrive.model_files import load_checkpoint
 from edgedrive.stage import StageError
 
@@ -146,13 +148,24 @@ class VAE(nn.Module):
 
 
 def vae_loss(
-    recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float
+    recon: torch.Tensor,
+    target: torch.Tensor,
+    mu: torch.Tensor,
+    logvar: torch.Tensor,
+    kl_weight: float,
+    pixel_weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(total, mse, kl): squared error summed over pixels and KL to N(0, I), each averaged over the batch."""
+    """(total, mse, kl): squared error summed over pixels and KL to N(0, I), each averaged over the batch.
+    ``pixel_weight`` (B, H, W), if given, weighs each pixel's error (all its channels alike)."""
     if recon.shape != target.shape:
         raise ValueError(f"recon {tuple(recon.shape)} and target {tuple(target.shape)} differ in shape")
     batch = recon.shape[0]
-    mse = (recon - target).pow(2).sum() / batch
+    sq = (recon - target).pow(2)
+    if pixel_weight is not None:
+        if pixel_weight.shape != (recon.shape[0], *recon.shape[2:]):
+            raise ValueError(f"pixel_weight {tuple(pixel_weight.shape)} does not match recon {tuple(recon.shape)}")
+        sq = sq * pixel_weight.unsqueeze(1)
+    mse = sq.sum() / batch
     kl = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum() / batch
     return mse + kl_weight * kl, mse, kl
 
@@ -203,20 +216,69 @@ class EpochStats:
     frames_per_s: float
 
 
+@dataclasses.dataclass(frozen=True)
+class Weighting:
+    """The per-class pixel weights of the reconstruction loss (see :mod:`edgedrive.class_weights`)."""
+
+    names: tuple[str, ...]
+    codes: torch.Tensor
+    frequencies: np.ndarray
+    weights: torch.Tensor
+    power: float
+
+    @classmethod
+    def from_frames(cls, frames: np.ndarray, power: float) -> "Weighting":
+        names = tuple(CLASSES)
+        palette = [CLASSES[n] for n in names]
+        freq = class_frequencies(frames, palette)
+        return cls(
+            names,
+            torch.from_numpy(colour_codes(palette)),
+            freq,
+            torch.from_numpy(class_weights(freq, power)).float(),
+            power,
+        )
+
+    def of(self, x: torch.Tensor) -> torch.Tensor | None:
+        """(B, H, W) pixel weights of the uint8 batch ``x``, or None when the loss is plain MSE."""
+        return pixel_weights(x, self.codes, self.weights) if self.power > 0 else None
+
+
+@dataclasses.dataclass
+class Evaluation:
+    loss: float
+    """Loss per frame, with the training loss's weighting."""
+    mse_per_pixel: float
+    """Unweighted squared error per pixel value (comparable across weightings)."""
+    mse_per_class: dict[str, float]
+    """Squared error per pixel value on the pixels of each class (nan when the class is absent)."""
+
+
 @torch.no_grad()
 def evaluate(
-    model: VAE, frames: np.ndarray, index: np.ndarray, batch_size: int, kl_weight: float
-) -> tuple[float, float]:
-    """(loss per frame, squared error per pixel value) over ``frames[index]``, decoding the mean."""
+    model: VAE, frames: np.ndarray, index: np.ndarray, batch_size: int, kl_weight: float, weighting: Weighting
+) -> Evaluation:
+    """Loss, squared error per pixel value and per class over ``frames[index]``, decoding the mean."""
     model.eval()
     total = sq_err = 0.0
+    class_err = torch.zeros(len(weighting.names), dtype=torch.float64)
+    class_px = torch.zeros(len(weighting.names), dtype=torch.float64)
     for start in range(0, len(index), batch_size):
         x = torch.from_numpy(frames[index[start : start + batch_size]])
         recon, mu, logvar = model(x)
-        loss, mse, _ = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight)
+        loss, _, _ = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight, weighting.of(x))
         total += loss.item() * len(x)
-        sq_err += mse.item() * len(x)
-    return total / len(index), sq_err / (len(index) * 3 * frames.shape[1] * frames.shape[2])
+        sq_err += (recon - frames_to_unit(x)).pow(2).sum().item()
+        err, px = per_class_squared_error(recon, x, weighting.codes)
+        class_err += err.double()
+        class_px += px.double()
+    per_class = {
+        name: (float(class_err[k] / (3 * class_px[k])) if class_px[k] > 0 else float("nan"))
+        for k, name in enumerate(weighting.names)
+    }
+    return Evaluation(
+        total / len(index), sq_err / (len(index) * 3 * frames.shape[1] * frames.shape[2]), per_class
+    )
 
 
 def train_epoch(
@@ -226,6 +288,7 @@ def train_epoch(
     index: np.ndarray,
     batch_size: int,
     kl_weight: float,
+    weighting: Weighting,
     generator: torch.Generator,
     desc: str,
 ) -> tuple[float, float, float]:
@@ -241,7 +304,7 @@ def train_epoch(
         # frames stay uint8 in memory; only the batch becomes float
         x = torch.from_numpy(frames[order[start : start + batch_size]])
         recon, mu, logvar = model(x)
-        loss, _, kl = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight)
+        loss, _, kl = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight, weighting.of(x))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -316,7 +379,13 @@ def train_vae_stage(cfg: Config) -> None:
     generator = torch.Generator().manual_seed(v.seed)
     model = VAE(v.latent_dim, height, width, tuple(v.channels), v.hidden)
     optimizer = torch.optim.Adam(model.parameters(), lr=v.lr)
+    # class shares from the training split only, so validation stays unseen
+    weighting = Weighting.from_frames(frames[train_idx], v.class_weight_power)
     log.info("training on %d frames, validating on %d, %d epochs", len(train_idx), len(val_idx), v.epochs)
+    log.info(
+        "pixel weights (power %.2f): %s", v.class_weight_power,
+        ", ".join(f"{n} {f:.4f} → {w:.2f}" for n, f, w in zip(weighting.names, weighting.frequencies, weighting.weights.tolist())),
+    )
 
     plot_csv = Path(cfg.paths.plots) / "train_vae" / "loss.csv"
     metrics_json = Path(cfg.paths.metrics) / "train_vae.json"
@@ -326,24 +395,27 @@ def train_vae_stage(cfg: Config) -> None:
     with tracking.stage_run("train_vae", cfg):
         for epoch in range(1, v.epochs + 1):
             train_loss, train_kl, fps = train_epoch(
-                model, optimizer, frames, train_idx, v.batch_size, v.kl_weight, generator, f"epoch {epoch}/{v.epochs}"
+                model, optimizer, frames, train_idx, v.batch_size, v.kl_weight, weighting, generator,
+                f"epoch {epoch}/{v.epochs}",
             )
-            val_loss, val_mse_px = evaluate(model, frames, val_idx, v.batch_size, v.kl_weight)
-            stats = EpochStats(epoch, train_loss, train_kl, val_loss, val_mse_px, fps)
+            val = evaluate(model, frames, val_idx, v.batch_size, v.kl_weight, weighting)
+            stats = EpochStats(epoch, train_loss, train_kl, val.loss, val.mse_per_pixel, fps)
             history.append(stats)
             mlflow.log_metrics(
                 {
                     "train_loss": train_loss,
-                    "val_loss": val_loss,
-                    "val_mse_per_pixel": val_mse_px,
+                    "val_loss": val.loss,
+                    "val_mse_per_pixel": val.mse_per_pixel,
                     "train_kl": train_kl,
                     "vae_frames_per_s": fps,
+                    **{f"val_mse_{name}": e for name, e in val.mse_per_class.items() if e == e},
                 },
                 step=epoch,
             )
             log.info(
-                "epoch %d/%d train_loss %.2f val_loss %.2f val_mse_per_pixel %.5f train_kl %.2f, %.1f frames/s",
-                epoch, v.epochs, train_loss, val_loss, val_mse_px, train_kl, fps,
+                "epoch %d/%d train_loss %.2f val_loss %.2f val_mse_per_pixel %.5f (%s) train_kl %.2f, %.1f frames/s",
+                epoch, v.epochs, train_loss, val.loss, val.mse_per_pixel,
+                " ".join(f"{n} {e:.4f}" for n, e in val.mse_per_class.items()), train_kl, fps,
             )
         seconds = time.perf_counter() - started
 
@@ -362,6 +434,10 @@ def train_vae_stage(cfg: Config) -> None:
                 "train_loss": last.train_loss,
                 "val_loss": last.val_loss,
                 "val_mse_per_pixel": last.val_mse_per_pixel,
+                **{f"val_mse_{name}": e for name, e in val.mse_per_class.items() if e == e},
+                "class_weight_power": v.class_weight_power,
+                **{f"pixel_weight_{n}": w for n, w in zip(weighting.names, weighting.weights.tolist())},
+                **{f"pixel_share_{n}": float(f) for n, f in zip(weighting.names, weighting.frequencies)},
                 "frames_per_s": last.frames_per_s,
                 "n_train": len(train_idx),
                 "n_val": len(val_idx),
