@@ -111,6 +111,8 @@ edge:
   threads: 1
   latency_repeats: 3
   latency_frames: 100
+  container_engine: podman
+  image: ''
 pil:
   precision: int8
   mode: lockstep

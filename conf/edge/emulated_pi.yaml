@@ -1,5 +1,6 @@
 # The emulated Raspberry Pi 4: an arm64 Debian root filesystem under qemu-user, CPU pinned to the A72.
 # For a real Pi: runtime: remote, host: <the Pi's address>, port: <the edge server's port>.
+# For the arm64 edge container (docker/edge.Dockerfile under qemu): runtime: container.
 runtime: rootfs
 host: 127.0.0.1
 port: 0
@@ -12,3 +13,7 @@ latency_repeats: 3
 # The timed repeats cover this many evenly spaced frames (RMSE always covers the whole dataset):
 # emulated fp32 costs hundreds of ms a frame.
 latency_frames: 100
+# runtime=container: the engine, and the image (empty: build docker/edge.Dockerfile from this checkout,
+# tagged by a hash of what goes into it, and reuse it while that is unchanged).
+container_engine: podman
+image: ""

@@ -231,7 +231,8 @@ class EdgeConfig:
     """The edge node: the emulated Pi (arm64 root filesystem under qemu-user) or a real Pi."""
 
     runtime: str
-    """rootfs (chroot via binfmt_misc), proot (rootless fallback), host (no emulation) or remote (a real Pi)."""
+    """rootfs (chroot via binfmt_misc), proot (rootless fallback), container (the arm64 edge image under
+    qemu), host (no emulation) or remote (a real Pi)."""
     host: str
     """Edge host for runtime=remote (the emulator and host runtimes listen on 127.0.0.1)."""
     port: int
@@ -250,6 +251,10 @@ class EdgeConfig:
     """Timed passes per precision in edge_eval; latencies are reported as medians over them."""
     latency_frames: int
     """Frames (evenly spaced) the timed passes cover; 0 = the whole dataset. RMSE always covers it all."""
+    container_engine: str
+    """runtime=container: podman or docker."""
+    image: str
+    """runtime=container: the edge image to run; empty = build docker/edge.Dockerfile from this checkout."""
 
 
 @dataclass
@@ -445,7 +450,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
     choices = {
         "quantize.calibrate_method": (cfg.quantize.calibrate_method, ("MinMax", "Entropy", "Percentile")),
-        "edge.runtime": (cfg.edge.runtime, ("rootfs", "proot", "host", "remote")),
+        "edge.runtime": (cfg.edge.runtime, ("rootfs", "proot", "container", "host", "remote")),
+        "edge.container_engine": (cfg.edge.container_engine, ("podman", "docker")),
         "pil.precision": (cfg.pil.precision, ("fp32", "fp16", "int8")),
         "pil.mode": (cfg.pil.mode, ("lockstep", "realtime")),
     }

@@ -25,7 +25,11 @@ REPO_SRC = Path(__file__).resolve().parents[1]
 
 
 def runtime_label(edge: EdgeConfig) -> str:
-    return {"rootfs": "emulated", "proot": "emulated", "host": "host", "remote": "pi"}[edge.runtime]
+    """How a runtime's timings are labelled: every qemu runtime (rootfs, proot, the arm64 container) is
+    ``emulated``; ``pi`` is a real Pi."""
+    return {"rootfs": "emulated", "proot": "emulated", "container": "emulated", "host": "host", "remote": "pi"}[
+        edge.runtime
+    ]
 
 
 def run_batch(edge: EdgeConfig, bundle_dir: Path, work: Path, precision: str, repeats: int) -> dict[str, np.ndarray]:
@@ -33,7 +37,7 @@ def run_batch(edge: EdgeConfig, bundle_dir: Path, work: Path, precision: str, re
     from edgedrive.emulator import EmulatedPi
 
     if edge.runtime == "remote":
-        raise StageError("edge_eval needs a runtime it can start (rootfs, proot or host); remote serves PIL only")
+        raise StageError("edge_eval needs a runtime it can start (rootfs, proot, container or host); remote serves PIL only")
     files = bundle.verify_bundle(bundle_dir)["files"]
     pi = EmulatedPi(edge, REPO_SRC)
     binds = {bundle_dir.resolve(): "/models", work: "/data:rw"}

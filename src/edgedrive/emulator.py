@@ -14,6 +14,9 @@ Runtimes (``edge.runtime``):
           proot has no read-only binds: every bind is writable there.
   host    no emulation: the host's ``sys.executable`` with the repo's ``src`` on PYTHONPATH (for
           comparisons and fast tests); binds are not remapped, pass host paths.
+  container  the arm64 edge image (``docker/edge.Dockerfile``) run by podman or docker under qemu
+          (:mod:`edgedrive.containers`); built from this checkout when ``edge.image`` is empty. The
+          image carries its own edge code: the checkout's is not mounted.
 
 The root filesystem is cached outside the repo in ``${EDGEDRIVE_CACHE:-~/.cache/edgedrive}/
 pi-rootfs-<hash16>``, keyed by :func:`recipe_hash`; it is built in a temporary directory beside that
@@ -53,7 +56,7 @@ log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[2]
 EDGE_REQUIREMENTS = REPO / "docker" / "edge-requirements.txt"
 BINFMT_DIR = Path("/proc/sys/fs/binfmt_misc")
-RUNTIMES = ("rootfs", "proot", "host")
+RUNTIMES = ("rootfs", "proot", "host", "container")
 
 # Bump RECIPE_VERSION whenever the build steps below change what ends up in the root filesystem:
 # it is hashed into the cache key, so every machine rebuilds.
@@ -540,6 +543,7 @@ class EmulatedPi:
         self.recipe_hash = recipe_hash(cfg, self.requirements)
         self.rootfs = self.cache_dir / f"pi-rootfs-{self.recipe_hash[:16]}"
         self._runtime: str | None = None
+        self._image: str | None = None
 
     # -- which runtime -------------------------------------------------------------------------
     @property
@@ -555,6 +559,15 @@ class EmulatedPi:
             return "host"
         if want == "remote":
             raise EmulatorError("edge.runtime is remote (a real Pi at edge.host): there is nothing to emulate")
+        if want == "container":
+            from edgedrive.containers import ContainerError, engine_prefix
+
+            try:
+                engine_prefix(self.cfg.container_engine)
+            except ContainerError as exc:
+                raise EmulatorError(f"edge.runtime=container: {exc}") from None
+            check_binfmt(self.binfmt_dir)
+            return "container"
         if want == "proot":
             if _proot_tools(self.proot_bin) is None:
                 raise EmulatorError("edge.runtime=proot needs proot and qemu-aarch64-static: as root run "
@@ -590,6 +603,9 @@ class EmulatedPi:
         """The root filesystem, built first when missing or half-built (``/`` for runtime host)."""
         if self.runtime == "host":
             return Path("/")
+        if self.runtime == "container":
+            self.image()
+            return Path("/")
         if self.stamp() is not None:
             return self.rootfs
         with _locked(self.cache_dir / f".{self.rootfs.name}.lock"):
@@ -602,6 +618,17 @@ class EmulatedPi:
                              proot_tools=_proot_tools(self.proot_bin))
         return self.rootfs
 
+    def image(self) -> str:
+        """runtime=container: the edge image's tag (the checkout's, built when missing, or edge.image)."""
+        if self._image is None:
+            from edgedrive.containers import ContainerError, ensure_edge_image
+
+            try:
+                self._image = ensure_edge_image(self.cfg)
+            except ContainerError as exc:
+                raise EmulatorError(str(exc)) from None
+        return self._image
+
     # -- running -------------------------------------------------------------------------------
     def command(self, argv: Sequence[str], binds: Mapping[Path | str, str] | None = None,
                 env: Mapping[str, str] | None = None, *, program: str | None = None) -> list[str]:
@@ -612,6 +639,10 @@ class EmulatedPi:
         if runtime == "host":
             extra = {"PYTHONPATH": str(self.repo_src), **(env or {})}
             return ["env", *_env_args(extra), program or sys.executable, *argv]
+        if runtime == "container":
+            from edgedrive.containers import run_command
+
+            return run_command(self.cfg, self.image(), argv, parse_binds(binds), env, program or "python")
         rootfs = self.ensure()
         all_binds = [Bind(self.edge_src, GUEST_EDGE), *parse_binds(binds)]
         guest_env = _guest_env(self.cfg, env)

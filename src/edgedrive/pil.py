@@ -343,7 +343,7 @@ def run_pil(cfg: Config) -> dict:
         "mode": p.mode,
         "precision": p.precision,
         "runtime": cfg.edge.runtime,
-        "emulated": cfg.edge.runtime in ("rootfs", "proot"),
+        "emulated": cfg.edge.runtime in ("rootfs", "proot", "container"),
         "episodes": rows,
         "mean": means,
         "latency": summarise_latency(per_step),

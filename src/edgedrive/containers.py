@@ -1,0 +1,383 @@
+"""The container path: build the x86_64 pipeline image and the linux/arm64 edge image, and run the edge
+node as that arm64 container (``edge.runtime: container``).
+
+Engines: podman (Debian's, what runs on our build machines) or docker. Podman runs containers here only
+with runc (crun fails on rlimits and cgroups) and with explicit ``--ulimit nofile/nproc``; both are
+passed. An arm64 container on x86_64 runs through binfmt_misc's qemu-aarch64, CPU model pinned by
+``QEMU_CPU`` (the Pi 4's Cortex-A72), and sees a Pi 4's ``/proc/cpuinfo`` (onnxruntime's CPU
+detection segfaults under qemu-user on the host's x86 one).
+
+No registry is reachable on our build machines, so each Dockerfile takes its base as the build
+argument ``BASE_IMAGE`` (default: the public python slim image). The local bases are made from root
+filesystems we build ourselves and import (``podman import --arch``):
+  arm64  the emulated Pi's root filesystem (:mod:`edgedrive.emulator`) without its venv and edge code;
+  amd64  a debootstrap of the same Debian suite with python3, pip, venv, git and CA certificates;
+each finished by ``docker/local-base.Dockerfile`` into what the Dockerfiles expect of python slim:
+``python`` and ``pip`` on PATH, pip allowed to install into the system Python.
+
+Images built from the checkout are tagged by a hash of what goes into them, so a changed Dockerfile,
+requirement or source file gives a new image and an unchanged one is not rebuilt. Build-time only,
+the host's pip configuration, its local indexes and its CA bundle are mounted into the build.
+
+CLI: ``python -m edgedrive.containers [--params params.yaml] [--engine E] build edge|pipeline|all``
+(prints the tags and image sizes as JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import configparser
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from edgedrive import atomic
+from edgedrive.config import EdgeConfig
+from edgedrive.emulator import (
+    GUEST_EDGE,
+    PI4_CPUINFO,
+    Bind,
+    EmulatedPi,
+    EmulatorError,
+    cache_root,
+    debian_mirror,
+    read_stamp,
+)
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+DOCKER = REPO / "docker"
+EDGE_DOCKERFILE = DOCKER / "edge.Dockerfile"
+PIPELINE_DOCKERFILE = DOCKER / "pipeline.Dockerfile"
+LOCAL_BASE_DOCKERFILE = DOCKER / "local-base.Dockerfile"
+ENGINES = ("podman", "docker")
+PLATFORMS = {"arm64": "linux/arm64", "amd64": "linux/amd64"}
+EDGE_IMAGE = "localhost/edgedrive-edge"
+PIPELINE_IMAGE = "localhost/edgedrive-pipeline"
+BASE_IMAGE = "localhost/edgedrive-base"
+ROOTFS_IMAGE = "localhost/edgedrive-rootfs"
+AMD64_PACKAGES = ("python3", "python3-pip", "python3-venv", "git", "ca-certificates")
+# What the arm64 base leaves out of the emulated Pi's rootfs: the edge venv and code belong to the image.
+ARM64_EXCLUDE = ("./opt/edge-venv", "./opt/edgedrive", "./etc/edgedrive", "./models", "./.complete")
+ULIMIT_CAP = 1048576
+
+
+class ContainerError(RuntimeError):
+    """An image cannot be built or a container cannot run; the message says what to fix."""
+
+
+# ---- the engine ----------------------------------------------------------------------------------
+def engine_prefix(engine: str) -> list[str]:
+    """The engine's command with its global flags (podman: ``--runtime runc`` when runc is installed)."""
+    if engine not in ENGINES:
+        raise ContainerError(f"unknown container engine {engine!r}: one of {', '.join(ENGINES)}")
+    binary = shutil.which(engine)
+    if binary is None:
+        hint = "`apt-get install podman runc`" if engine == "podman" else "Docker Engine"
+        raise ContainerError(f"{engine} is not installed ({hint})")
+    if engine == "podman" and shutil.which("runc"):
+        return [binary, "--runtime", "runc"]
+    return [binary]
+
+
+def ulimit_args() -> list[str]:
+    """Explicit ``--ulimit``s for nofile and nproc: this process's hard limits, capped."""
+    args = []
+    for name, which in (("nofile", resource.RLIMIT_NOFILE), ("nproc", resource.RLIMIT_NPROC)):
+        hard = resource.getrlimit(which)[1]
+        value = ULIMIT_CAP if hard == resource.RLIM_INFINITY else min(hard, ULIMIT_CAP)
+        args += ["--ulimit", f"{name}={value}:{value}"]
+    return args
+
+
+def _engine(engine: str, args: Sequence[str], **kwargs: Any) -> subprocess.CompletedProcess:
+    kwargs.setdefault("capture_output", True)
+    kwargs.setdefault("text", True)
+    return subprocess.run([*engine_prefix(engine), *args], stdin=subprocess.DEVNULL, **kwargs)
+
+
+def image_exists(engine: str, tag: str) -> bool:
+    return _engine(engine, ["image", "inspect", "--format", "{{.Id}}", tag]).returncode == 0
+
+
+def image_size(engine: str, tag: str) -> int:
+    """The image's size in bytes, as the engine reports it."""
+    proc = _engine(engine, ["image", "inspect", "--format", "{{.Size}}", tag])
+    if proc.returncode != 0:
+        raise ContainerError(f"no image {tag}: {proc.stderr.strip()[-500:]}")
+    return int(proc.stdout.strip())
+
+
+def _stream(what: str, cmd: list[str], **kwargs: Any) -> float:
+    """Run a build step with its output on our stderr; seconds it took."""
+    log.info("%s ...", what)
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, stdin=kwargs.pop("stdin", subprocess.DEVNULL), stdout=2, stderr=2, **kwargs)
+    if proc.returncode != 0:
+        raise ContainerError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)[:600]}")
+    seconds = time.monotonic() - t0
+    log.info("%s done in %.0f s", what, seconds)
+    return seconds
+
+
+# ---- what a build may read from the host ---------------------------------------------------------
+def _pip_config_paths(files: Sequence[Path]) -> list[Path]:
+    """Local paths pip's config files point at (find-links, file:// indexes, constraints, cert)."""
+    paths = []
+    for path in files:
+        parser = configparser.ConfigParser()
+        try:
+            parser.read(path)
+        except configparser.Error:
+            continue
+        for section in parser.sections():
+            for value in parser[section].values():
+                for word in value.split():
+                    word = word.removeprefix("file://")
+                    if word.startswith("/"):
+                        paths.append(Path(word))
+    return paths
+
+
+def build_mounts() -> list[str]:
+    """``--volume`` flags (read-only) for the host's pip configuration and what it names: local
+    indexes, wheel folders, the constraints file, and the CA bundle (it may hold a proxy's CA)."""
+    configs = [p for p in (Path("/etc/pip.conf"), Path("/etc/xdg/pip/pip.conf")) if p.is_file()]
+    wanted = [*configs, *_pip_config_paths(configs)]
+    if Path("/etc/xdg/pip").is_dir():
+        wanted.append(Path("/etc/xdg/pip"))
+    for var in ("PIP_FIND_LINKS", "PIP_CONSTRAINT"):
+        wanted += [Path(w) for w in os.environ.get(var, "").split() if w.startswith("/")]
+    ca = os.environ.get("PIP_CERT") or os.environ.get("SSL_CERT_FILE") or "/etc/ssl/certs/ca-certificates.crt"
+    wanted.append(Path(ca))
+    out: list[str] = []
+    seen: set[Path] = set()
+    for path in wanted:
+        # a folder that holds another mount (/etc/xdg/pip and its pip.conf) is mounted once
+        if path.exists() and path not in seen and not any(p in seen for p in path.parents):
+            seen.add(path)
+            out += ["--volume", f"{path}:{path}:ro"]
+    return out
+
+
+def build_args_from_env() -> dict[str, str]:
+    """Proxy and index settings of our environment that the build's pip should also see."""
+    names = ("http_proxy", "https_proxy", "no_proxy", "HTTP_PROXY", "HTTPS_PROXY", "NO_PROXY",
+             "PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_DEFAULT_TIMEOUT")
+    return {k: os.environ[k] for k in names if k in os.environ}
+
+
+# ---- content hashes ------------------------------------------------------------------------------
+def content_hash(*parts: str | bytes | Path) -> str:
+    """sha256 over the parts (a Path contributes its relative name and bytes; a folder, every file)."""
+    h = hashlib.sha256()
+
+    def feed(data: bytes) -> None:
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+
+    for part in parts:
+        if isinstance(part, Path):
+            files = sorted(p for p in part.rglob("*") if p.is_file() and "__pycache__" not in p.parts) \
+                if part.is_dir() else [part]
+            for f in files:
+                feed(str(f.relative_to(REPO) if f.is_relative_to(REPO) else f).encode())
+                feed(f.read_bytes())
+        else:
+            feed(part.encode() if isinstance(part, str) else part)
+    return h.hexdigest()
+
+
+# ---- local bases (no registry) -------------------------------------------------------------------
+def amd64_rootfs(cfg: EdgeConfig, cache_dir: Path | None = None) -> Path:
+    """A cached debootstrap of Debian ``cfg.debian_suite`` for amd64 with :data:`AMD64_PACKAGES`."""
+    if os.geteuid() != 0:
+        raise ContainerError("building the amd64 base (debootstrap) needs root")
+    debootstrap = shutil.which("debootstrap")
+    if debootstrap is None:
+        raise ContainerError("debootstrap is missing: as root run `apt-get install debootstrap`")
+    digest = content_hash("amd64 base rootfs 1", cfg.debian_suite, ",".join(AMD64_PACKAGES))
+    root = (cache_dir or cache_root()) / f"amd64-rootfs-{digest[:16]}"
+    if read_stamp(root, digest) is not None:
+        return root
+    mirror, keyring = debian_mirror(cfg.debian_suite)
+    t0 = time.monotonic()
+    with atomic.directory(root) as tmp:
+        cmd = [debootstrap, "--arch=amd64", "--variant=minbase", f"--include={','.join(AMD64_PACKAGES)}"]
+        if keyring and Path(keyring).is_file():
+            cmd.append(f"--keyring={keyring}")
+        cmd += [cfg.debian_suite, str(tmp)] + ([mirror] if mirror else [])
+        _stream(f"debootstrap amd64 {cfg.debian_suite} from {mirror or 'the default mirror'}", cmd)
+        for junk in ("var/cache/apt/archives", "var/lib/apt/lists"):
+            for path in (tmp / junk).glob("*"):
+                if path.is_file() and path.name != "lock":
+                    path.unlink()
+        (tmp / ".complete").write_text(json.dumps(
+            {"recipe_hash": digest, "build_s": round(time.monotonic() - t0, 1), "mirror": mirror}) + "\n")
+    return root
+
+
+def import_rootfs(engine: str, rootfs: Path, arch: str, tag: str, exclude: Sequence[str] = ()) -> float:
+    """``tar`` the root filesystem into ``<engine> import --arch``; seconds it took."""
+    tar = ["tar", "-C", str(rootfs), "--numeric-owner", *(f"--exclude={e}" for e in exclude), "-c", "."]
+    log.info("importing %s (%s) as %s", rootfs, arch, tag)
+    t0 = time.monotonic()
+    with subprocess.Popen(tar, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL) as producer:
+        args = ["import", *(["--arch", arch] if engine == "podman" else ["--platform", PLATFORMS[arch]]),
+                "-", tag]
+        proc = subprocess.run([*engine_prefix(engine), *args], stdin=producer.stdout, capture_output=True, text=True)
+        producer.stdout.close()  # type: ignore[union-attr]
+        tar_rc = producer.wait()
+    if tar_rc != 0 or proc.returncode != 0:
+        raise ContainerError(f"importing {rootfs} as {tag} failed (tar exit {tar_rc}): {proc.stderr.strip()[-800:]}")
+    return time.monotonic() - t0
+
+
+def local_base(cfg: EdgeConfig, engine: str, arch: str) -> str:
+    """The tag of a python-slim-like local base for ``arch`` (built when missing)."""
+    if arch == "arm64":
+        pi = EmulatedPi(dataclasses.replace(cfg, runtime="rootfs"), REPO / "src")
+        rootfs, exclude, recipe = pi.ensure(), ARM64_EXCLUDE, pi.recipe_hash
+    elif arch == "amd64":
+        rootfs = amd64_rootfs(cfg)
+        exclude, recipe = ("./.complete",), rootfs.name
+    else:
+        raise ContainerError(f"no local base for arch {arch!r}: arm64 or amd64")
+    digest = content_hash(recipe, arch, LOCAL_BASE_DOCKERFILE, *exclude)[:12]
+    tag = f"{BASE_IMAGE}:{arch}-{digest}"
+    if image_exists(engine, tag):
+        return tag
+    raw = f"{ROOTFS_IMAGE}:{arch}-{digest}"
+    if not image_exists(engine, raw):
+        import_rootfs(engine, rootfs, arch, raw, exclude)
+    build_image(engine, LOCAL_BASE_DOCKERFILE, tag, platform=PLATFORMS[arch], base_image=raw, host_config=False)
+    return tag
+
+
+# ---- building ------------------------------------------------------------------------------------
+def build_image(engine: str, dockerfile: Path, tag: str, *, platform: str, base_image: str | None,
+                build_args: Mapping[str, str] | None = None, host_config: bool = True,
+                extra_tags: Sequence[str] = ()) -> dict[str, Any]:
+    """``<engine> build`` of ``dockerfile`` with the repository as context; tag, seconds, size."""
+    args = ["build", "--platform", platform, "--network", "host", "-f", str(dockerfile), "-t", tag]
+    for extra in extra_tags:
+        args += ["-t", extra]
+    if engine == "podman":
+        args += ulimit_args()
+    all_args = {**(build_args_from_env() if host_config else {}), **(build_args or {})}
+    if base_image:
+        all_args["BASE_IMAGE"] = base_image
+    for key, value in all_args.items():
+        args += ["--build-arg", f"{key}={value}"]
+    if host_config and engine == "podman":  # docker build has no --volume
+        args += build_mounts()
+    seconds = _stream(f"{engine} build {dockerfile.name} → {tag} ({platform})", [*engine_prefix(engine), *args, str(REPO)])
+    return {"tag": tag, "platform": platform, "build_s": round(seconds, 1), "size_bytes": image_size(engine, tag)}
+
+
+def edge_image_tag(cfg: EdgeConfig, engine: str, base: str) -> str:
+    digest = content_hash(base, EDGE_DOCKERFILE, DOCKER / "edge-requirements.txt", REPO / "src/edgedrive/edge")
+    return f"{EDGE_IMAGE}:{digest[:12]}"
+
+
+def ensure_edge_image(cfg: EdgeConfig, engine: str | None = None) -> str:
+    """``cfg.image`` when set (used as it is), else the checkout's edge image, built when missing."""
+    engine = engine or cfg.container_engine
+    if cfg.image:
+        if not image_exists(engine, cfg.image):
+            raise ContainerError(f"edge.image {cfg.image} is not in {engine}'s image store (build or pull it)")
+        return cfg.image
+    base = local_base(cfg, engine, "arm64")
+    tag = edge_image_tag(cfg, engine, base)
+    if not image_exists(engine, tag):
+        build_image(engine, EDGE_DOCKERFILE, tag, platform=PLATFORMS["arm64"], base_image=base,
+                    extra_tags=[f"{EDGE_IMAGE}:latest"])
+    return tag
+
+
+def ensure_pipeline_image(cfg: EdgeConfig, engine: str | None = None) -> str:
+    engine = engine or cfg.container_engine
+    base = local_base(cfg, engine, "amd64")
+    digest = content_hash(base, PIPELINE_DOCKERFILE, REPO / "pyproject.toml", REPO / "README.md", REPO / "src")
+    tag = f"{PIPELINE_IMAGE}:{digest[:12]}"
+    if not image_exists(engine, tag):
+        # no PyTorch CPU index here: torch comes from the host's local wheels, mounted for the build
+        build_image(engine, PIPELINE_DOCKERFILE, tag, platform=PLATFORMS["amd64"], base_image=base,
+                    build_args={"TORCH_INDEX_URL": ""}, extra_tags=[f"{PIPELINE_IMAGE}:latest"])
+    return tag
+
+
+# ---- running the edge node -----------------------------------------------------------------------
+def pi_cpuinfo(cache_dir: Path | None = None) -> Path:
+    """A Pi 4's /proc/cpuinfo in the cache, to mount over the container's."""
+    path = (cache_dir or cache_root()) / "pi4-cpuinfo"
+    if not path.is_file() or path.read_text() != PI4_CPUINFO:
+        atomic.write_text(path, PI4_CPUINFO)
+        path.chmod(0o644)
+    return path
+
+
+def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequence[Bind],
+                env: Mapping[str, str] | None = None, program: str = "python") -> list[str]:
+    """The host command line that runs ``program argv...`` in the arm64 edge container: host network
+    (the server prints the port it bound), the binds, QEMU_CPU and the Pi's cpuinfo; removed on exit."""
+    engine = cfg.container_engine
+    cmd = [*engine_prefix(engine), "run", "--rm", "-i", "--network", "host", "--platform", PLATFORMS["arm64"]]
+    if engine == "podman":
+        cmd += ulimit_args()
+    for key, value in {"QEMU_CPU": cfg.qemu_cpu, **(env or {})}.items():
+        cmd += ["--env", f"{key}={value}"]
+    cmd += ["--volume", f"{pi_cpuinfo()}:/proc/cpuinfo:ro"]
+    for bind in binds:
+        if bind.guest == GUEST_EDGE:  # the image carries its own edge code
+            continue
+        # The image runs as a non-root user: podman's U hands a writable bind (a stage's temporary
+        # work folder) to that user; docker users give it a writable mode themselves.
+        mode = ("rw,U" if engine == "podman" else "rw") if bind.writable else "ro"
+        cmd += ["--volume", f"{bind.host}:{bind.guest}:{mode}"]
+    return [*cmd, "--entrypoint", program, image, *argv]
+
+
+# ---- CLI -----------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m edgedrive.containers", description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("build",))
+    parser.add_argument("what", nargs="?", choices=("edge", "pipeline", "all"), default="all")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--engine", choices=ENGINES, help="override edge.container_engine")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[containers] %(levelname)s %(message)s")
+    from edgedrive.emulator import _load_edge_config
+
+    cfg = _load_edge_config(args.params)
+    engine = args.engine or cfg.container_engine
+    try:
+        out: dict[str, Any] = {"engine": engine}
+        t0 = time.monotonic()
+        if args.what in ("edge", "all"):
+            tag = ensure_edge_image(cfg, engine)
+            out["edge"] = {"tag": tag, "size_bytes": image_size(engine, tag)}
+        if args.what in ("pipeline", "all"):
+            tag = ensure_pipeline_image(cfg, engine)
+            out["pipeline"] = {"tag": tag, "size_bytes": image_size(engine, tag)}
+        out["seconds"] = round(time.monotonic() - t0, 1)
+        print(json.dumps(out, indent=2))
+    except (ContainerError, EmulatorError) as exc:
+        print(f"[containers] error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
