@@ -1,30 +1,29 @@
-# The edge node (a Raspberry Pi 4 running the edge server) as an arm64 image: the same contents as the
-# emulated Pi's root filesystem that src/edgedrive/emulator.py builds (Debian bookworm, Python 3.11,
-# docker/edge-requirements.txt, only src/edgedrive/edge of our code). No registry serves images on our
-# build machine, so the local runtime is that rootfs; this file is for people with Docker.
+# The edge node (a Raspberry Pi 4 running the edge server) as a linux/arm64 image: only numpy,
+# onnxruntime and the `edge` package of our code, a non-root user, the models mounted read-only at
+# /models, port 7000, a HEALTHCHECK. The emulated Pi's root filesystem (src/edgedrive/emulator.py)
+# installs the same docker/edge-requirements.txt, so the two cannot drift.
 #
 # Build from the repository root (on x86_64 buildx runs the arm64 steps under qemu via binfmt_misc):
 #   docker buildx build --platform linux/arm64 -f docker/edge.Dockerfile -t edgedrive-edge --load .
-# Run (the models directory is mounted read-only; pin the CPU model to the Pi 4's when emulated):
-#   docker run --rm --platform linux/arm64 -e QEMU_CPU=cortex-a72 -p 7000:7000 \
-#     -v "$PWD/models/bundle:/models:ro" edgedrive-edge \
-#     --encoder /models/encoder.onnx --actor /models/actor.onnx --host 0.0.0.0 --port 7000 ...
-# On a real Pi 4 (64-bit OS) the same image runs natively: `docker build` there needs no --platform.
-# Under qemu-user (qemu 7.2) the container sees the host's x86 /proc/cpuinfo and onnxruntime segfaults
-# on import; mount a Pi 4's over it:
+# Run (pin the CPU model to the Pi 4's when emulated; the default command serves /models on 7000):
 #   python -m edgedrive.emulator cpuinfo > /tmp/pi4-cpuinfo
-#   docker run ... -v /tmp/pi4-cpuinfo:/proc/cpuinfo:ro ...
+#   docker run --rm --platform linux/arm64 -e QEMU_CPU=cortex-a72 -p 7000:7000 \
+#     -v /tmp/pi4-cpuinfo:/proc/cpuinfo:ro -v "$PWD/models/onnx/int8:/models:ro" edgedrive-edge
+# Under qemu-user the container sees the host's x86 /proc/cpuinfo and onnxruntime segfaults on
+# import: hence the Pi 4's mounted over it. On a real Pi 4 (64-bit OS) the image runs natively and
+# needs neither. The pipeline runs it itself with `edge.runtime=container` (src/edgedrive/containers.py:
+# podman here, with a local base because no registry is reachable; BASE_IMAGE is that base).
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 # The platform comes from the build (`--platform linux/arm64`), not from FROM, so one file serves both a
 # cross build here and a native build on a Pi.
 FROM ${BASE_IMAGE}
 
-ARG EDGE_PORT=7000
-
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONUNBUFFERED=1 \
-    PYTHONPATH=/opt/edgedrive
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONPATH=/opt/edgedrive \
+    EDGE_PORT=7000
 
 COPY docker/edge-requirements.txt /etc/edgedrive/edge-requirements.txt
 # Wheels only: both pins have aarch64 cp311 wheels, and compiling under emulation would take hours.
@@ -40,6 +39,12 @@ RUN useradd --system --no-create-home --uid 10001 edge
 USER 10001
 WORKDIR /opt/edgedrive
 
-EXPOSE ${EDGE_PORT}
+EXPOSE 7000
 VOLUME ["/models"]
+# Healthy while the server listens (read from /proc/net/tcp: a probe never takes the PIL client's place).
+# Under emulation onnxruntime takes ~20 s to import, hence the start period.
+HEALTHCHECK --interval=30s --timeout=10s --start-period=60s --retries=3 \
+    CMD ["python", "-m", "edgedrive.edge.health"]
 ENTRYPOINT ["python", "-m", "edgedrive.edge.server"]
+# Serves the bundle mounted at /models, checked against the sha256 its manifest.json lists.
+CMD ["--bundle", "/models", "--host", "0.0.0.0", "--port", "7000"]

@@ -456,3 +456,39 @@ def test_batch_refuses_a_bad_hash_or_dataset_and_writes_nothing(models, dataset,
     assert batch.main([*model_args(models), *common[:1], str(wrong), *common[2:]]) == 2
     assert "the encoder takes uint8 [N,80,160,3]" in capsys.readouterr().err
     assert not out_path.exists()
+
+
+def test_bundle_option_fills_paths_and_hashes_from_the_manifest(tmp_path, capsys):
+    from edgedrive.edge.server import parse_args
+
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"files": {"encoder.onnx": {"sha256": "e" * 64}, "actor.onnx": {"sha256": "a" * 64}}})
+    )
+    args = parse_args(["--bundle", str(tmp_path), "--port", "7000"])
+    assert (args.encoder, args.encoder_sha256) == (str(tmp_path / "encoder.onnx"), "e" * 64)
+    assert (args.actor, args.actor_sha256) == (str(tmp_path / "actor.onnx"), "a" * 64)
+    # an explicit hash wins over the manifest's
+    assert parse_args(["--bundle", str(tmp_path), "--actor-sha256", "b" * 64]).actor_sha256 == "b" * 64
+
+
+@pytest.mark.parametrize(
+    "manifest, message",
+    [(None, "cannot read"), ("{not json", "cannot read"), ('{"files": {"encoder.onnx": {}}}', "no sha256")],
+)
+def test_bundle_option_rejects_a_bad_manifest(tmp_path, capsys, manifest, message):
+    from edgedrive.edge.server import parse_args
+
+    if manifest is not None:
+        (tmp_path / "manifest.json").write_text(manifest)
+    with pytest.raises(SystemExit):
+        parse_args(["--bundle", str(tmp_path)])
+    assert message in capsys.readouterr().err
+
+
+def test_model_options_are_required_without_a_bundle(capsys):
+    from edgedrive.edge.batch import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(["--encoder", "e.onnx", "--dataset", "d.npz", "--out", "o.npz"])
+    err = capsys.readouterr().err
+    assert "--encoder-sha256" in err and "--actor" in err and "--bundle" in err

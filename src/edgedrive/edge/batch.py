@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair
+from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair, resolve_model_arguments
 
 
 class DatasetError(ValueError):
@@ -140,7 +140,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="time the repeats over this many evenly spaced frames (0: the whole dataset)")
     parser.add_argument("--threads", type=_at_least(1), default=1, help="onnxruntime intra-op threads")
     parser.add_argument("--warmup", type=_at_least(0), default=5, help="untimed frames before the first pass")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    resolve_model_arguments(parser, args)
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -180,8 +180,41 @@ def load_policy_pair(encoder_path: str | os.PathLike, encoder_sha256: str, actor
 
 
 def add_model_arguments(parser) -> None:
-    """The command-line options that name the two model files and their expected sha256."""
-    parser.add_argument("--encoder", required=True, help="encoder ONNX file")
-    parser.add_argument("--encoder-sha256", required=True, help="expected sha256 of the encoder file")
-    parser.add_argument("--actor", required=True, help="actor ONNX file")
-    parser.add_argument("--actor-sha256", required=True, help="expected sha256 of the actor file")
+    """The command-line options that name the two model files and their expected sha256: each given,
+    or ``--bundle DIR``, whose manifest.json supplies what is not given."""
+    parser.add_argument("--bundle", help="bundle directory: encoder.onnx, actor.onnx and the manifest.json "
+                                         "listing their sha256 (the defaults of the four options below)")
+    parser.add_argument("--encoder", help="encoder ONNX file")
+    parser.add_argument("--encoder-sha256", help="expected sha256 of the encoder file")
+    parser.add_argument("--actor", help="actor ONNX file")
+    parser.add_argument("--actor-sha256", help="expected sha256 of the actor file")
+
+
+MANIFEST = "manifest.json"
+BUNDLE_FILES = {"encoder": "encoder.onnx", "actor": "actor.onnx"}
+
+
+def resolve_model_arguments(parser, args) -> None:
+    """Fill the model options from ``--bundle``'s manifest; ``parser.error`` when one stays unset or
+    the manifest is unreadable. The manifest is only as trusted as the folder it lies in: pass the
+    hashes explicitly when the models come from elsewhere."""
+    import json
+
+    if args.bundle:
+        manifest_path = Path(args.bundle) / MANIFEST
+        try:
+            files = json.loads(manifest_path.read_text())["files"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            parser.error(f"--bundle {args.bundle}: cannot read {manifest_path}: {exc}")
+        for role, name in BUNDLE_FILES.items():
+            entry = files.get(name) if isinstance(files, dict) else None
+            if getattr(args, role) is None:
+                setattr(args, role, str(Path(args.bundle) / name))
+            if getattr(args, f"{role}_sha256") is None:
+                if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str):
+                    parser.error(f"--bundle {args.bundle}: {manifest_path} lists no sha256 for {name}")
+                setattr(args, f"{role}_sha256", entry["sha256"])
+    missing = [f"--{name.replace('_', '-')}" for name in ("encoder", "encoder_sha256", "actor", "actor_sha256")
+               if getattr(args, name) is None]
+    if missing:
+        parser.error(f"missing {', '.join(missing)} (give them, or --bundle DIR)")

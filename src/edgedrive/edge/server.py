@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from edgedrive.edge import protocol as p
-from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair
+from edgedrive.edge.models import EdgePolicy, add_model_arguments, load_policy_pair, resolve_model_arguments
 
 # After a fatal error, read (and drop) what the client already sent for at most this long / this much,
 # so closing does not reset the connection before the client has read the ERROR reply.
@@ -230,6 +230,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--idle-timeout", type=_non_negative_float, default=0.0,
                         help="drop a client silent this long between frames (0: never)")
     args = parser.parse_args(argv)
+    resolve_model_arguments(parser, args)
     if not 0 <= args.port <= 65535:
         parser.error(f"--port must be 0..65535, got {args.port}")
     return args
