@@ -26,20 +26,29 @@ ENV PIP_NO_CACHE_DIR=1 \
     MPLBACKEND=Agg \
     HOME=/home/edgedrive
 
-# git for DVC. Not version-pinned: Debian's security updates replace a pinned version within weeks and
-# the build would break; the base image's suite pins the major version.
+# git for DVC; debootstrap, qemu-user-static and proot for the emulated Pi that edge_eval and pil start
+# (src/edgedrive/emulator.py: as root, in a privileged container, as docker/compose.yaml runs it).
+# Not version-pinned: Debian's security updates replace a pinned version within weeks and the build
+# would break; the base image's suite pins the major version.
 # hadolint ignore=DL3008
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends git \
+    && apt-get install -y --no-install-recommends git debootstrap qemu-user-static proot ca-certificates \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --create-home --uid 1000 edgedrive
 
 WORKDIR /opt/edgedrive
-COPY pyproject.toml README.md ./
-COPY src ./src
-# The project itself; every dependency it pulls is pinned with == in pyproject.toml.
+# The pinned dependencies first, from pyproject.toml alone, so that a change to the sources rebuilds
+# only the small layer below (every dependency is pinned with == in pyproject.toml).
+COPY pyproject.toml ./
 # hadolint ignore=DL3013
-RUN pip install --no-compile ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} . \
+RUN python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" \
+        > /tmp/requirements.txt \
+    && pip install --no-compile ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+COPY README.md ./
+COPY src ./src
+# hadolint ignore=DL3013
+RUN pip install --no-compile --no-deps . \
     && python -c "import edgedrive, torch, torchrl, highway_env, onnxruntime, mlflow, dvc; print('torch', torch.__version__)"
 
 # numeric, so a host user id passed with `-u` works the same way

@@ -39,10 +39,10 @@ def _restore_tracking_uri():
         os.environ["MLFLOW_TRACKING_URI"] = before
 
 
-@pytest.fixture(scope="session")
-def smoke_repo(tmp_path_factory) -> Path:
-    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
-    repo = tmp_path_factory.mktemp("smoke-repo")
+def make_smoke_repo(repo: Path) -> Path:
+    """A copy of the project's pipeline files in ``repo`` with params.yaml composed for experiment=smoke,
+    git and DVC initialised, not yet reproduced."""
+    repo.mkdir(parents=True, exist_ok=True)
     for name in ("dvc.yaml", "pipeline", "conf", "docker"):
         src = ROOT / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
@@ -52,8 +52,13 @@ def smoke_repo(tmp_path_factory) -> Path:
     (repo / "params.yaml").write_text(yaml.safe_dump(compose_params(["experiment=smoke"]), sort_keys=False))
     assert _run(["git", "init", "-q"], cwd=repo).returncode == 0
     assert _dvc("init", "-q", cwd=repo).returncode == 0
-    proc = _dvc("repro", cwd=repo)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return repo
 
 
+@pytest.fixture(scope="session")
+def smoke_repo(tmp_path_factory) -> Path:
+    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
+    repo = make_smoke_repo(tmp_path_factory.mktemp("smoke-repo"))
+    proc = _dvc("repro", cwd=repo)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return repo

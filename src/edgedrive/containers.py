@@ -336,6 +336,9 @@ def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequenc
     cmd = [*engine_prefix(engine), "run", "--rm", "-i", "--network", "host", "--platform", PLATFORMS["arm64"]]
     if engine == "podman":
         cmd += ulimit_args()
+    elif any(b.writable for b in binds):
+        # docker has no U: run as the host user who owns the writable bind (the image's user is 10001)
+        cmd += ["--user", f"{os.getuid()}:{os.getgid()}"]
     for key, value in {"QEMU_CPU": cfg.qemu_cpu, **(env or {})}.items():
         cmd += ["--env", f"{key}={value}"]
     cmd += ["--volume", f"{pi_cpuinfo()}:/proc/cpuinfo:ro"]
@@ -343,7 +346,7 @@ def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequenc
         if bind.guest == GUEST_EDGE:  # the image carries its own edge code
             continue
         # The image runs as a non-root user: podman's U hands a writable bind (a stage's temporary
-        # work folder) to that user; docker users give it a writable mode themselves.
+        # work folder) to that user; with docker the container runs as the folder's owner instead.
         mode = ("rw,U" if engine == "podman" else "rw") if bind.writable else "ro"
         cmd += ["--volume", f"{bind.host}:{bind.guest}:{mode}"]
     return [*cmd, "--entrypoint", program, image, *argv]

@@ -1,0 +1,113 @@
+# The team stack: an MLflow tracking server on PostgreSQL with proxied artifact storage, the pipeline
+# container logging to it, and the arm64 edge container under qemu as the PIL edge node.
+#
+#   docker run --privileged --rm tonistiigi/binfmt --install arm64     # once per host: qemu in binfmt_misc
+#   docker compose -f docker/compose.yaml up -d mlflow                 # PostgreSQL + MLflow on :5000
+#   docker compose -f docker/compose.yaml run --rm pipeline            # dvc repro, logged to the server
+#   docker compose -f docker/compose.yaml --profile pil up -d edge     # the edge node, serving models/onnx/int8
+#   docker compose -f docker/compose.yaml run --rm pipeline sh -c \
+#     'python -m edgedrive compose edge.runtime=remote edge.host=edge edge.port=7000 && dvc repro pil'
+#
+# One person needs none of this: `bash scripts/dev repro` uses a local SQLite store (README).
+# Set POSTGRES_PASSWORD in the environment (or an .env file beside this one) for anything shared.
+name: edgedrive
+
+x-pipeline-image: &pipeline-image
+  image: edgedrive-pipeline:latest
+  build:
+    context: ..
+    dockerfile: docker/pipeline.Dockerfile
+
+services:
+  postgres:
+    image: postgres:16-bookworm
+    environment:
+      POSTGRES_USER: mlflow
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-mlflow}
+      POSTGRES_DB: mlflow
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U mlflow -d mlflow"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  mlflow:
+    <<: *pipeline-image
+    # Runs and the model registry in PostgreSQL; artifacts uploaded through the server (proxied) into
+    # the mlartifacts volume, so clients need no access to the storage itself.
+    command:
+      - mlflow
+      - server
+      - --backend-store-uri
+      - postgresql+psycopg2://mlflow:${POSTGRES_PASSWORD:-mlflow}@postgres:5432/mlflow
+      - --serve-artifacts
+      - --artifacts-destination
+      - /mlartifacts
+      - --host
+      - 0.0.0.0
+      - --port
+      - "5000"
+      # MLflow 3 refuses Host headers it does not know (DNS-rebinding guard): name the service too.
+      - --allowed-hosts
+      - mlflow,mlflow:5000,localhost,localhost:5000,127.0.0.1,127.0.0.1:5000
+    user: "1000"
+    volumes:
+      - mlartifacts:/mlartifacts
+    ports:
+      - "5000:5000"
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:5000/health', timeout=5)"]
+      interval: 10s
+      timeout: 10s
+      retries: 30
+    restart: unless-stopped
+
+  pipeline:
+    <<: *pipeline-image
+    environment:
+      MLFLOW_TRACKING_URI: http://mlflow:5000
+    # The repository, so DVC's cache and every output stay on the host; the emulated Pi's root
+    # filesystem is cached in a volume. Root and privileged: edge_eval and pil start the emulated Pi
+    # (a chroot with bind mounts, through the host's binfmt_misc).
+    volumes:
+      - ..:/work
+      - edgedrive-cache:/root/.cache/edgedrive
+    working_dir: /work
+    user: "0"
+    privileged: true
+    command:
+      - sh
+      - -c
+      - mountpoint -q /proc/sys/fs/binfmt_misc || mount -t binfmt_misc binfmt_misc /proc/sys/fs/binfmt_misc; exec dvc repro
+    depends_on:
+      mlflow:
+        condition: service_healthy
+
+  edge:
+    image: edgedrive-edge:latest
+    build:
+      context: ..
+      dockerfile: docker/edge.Dockerfile
+    # The Pi 4: arm64 under qemu on an x86_64 host (natively on a Pi), CPU model pinned to its A72.
+    platform: linux/arm64
+    environment:
+      QEMU_CPU: cortex-a72
+    volumes:
+      - ../models/onnx/${PIL_PRECISION:-int8}:/models:ro
+      # onnxruntime segfaults on the host's x86 cpuinfo under qemu-user: show it a Pi 4's
+      - ./pi4-cpuinfo:/proc/cpuinfo:ro
+    ports:
+      - "7000:7000"
+    profiles: ["pil"]
+    restart: on-failure
+
+volumes:
+  pgdata:
+  mlartifacts:
+  edgedrive-cache:

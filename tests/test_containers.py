@@ -1,0 +1,254 @@
+"""The container path for real: the arm64 edge image and the x86_64 pipeline image built with podman
+from local bases (no registry here), the edge image run under qemu as the PIL edge node, and the
+command lines and compose file that get them there."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from edgedrive import containers
+from edgedrive.compose import compose_params
+from edgedrive.config import from_dict
+from edgedrive.emulator import GUEST_EDGE, PI4_CPUINFO, Bind
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _edge_cfg(**changes):
+    return dataclasses.replace(from_dict(compose_params(["experiment=smoke"])).edge, **changes)
+
+
+# ---- command lines, mounts, hashes (no engine needed) -------------------------------------------------
+def test_run_command_runs_the_arm64_image_with_the_pis_cpu_and_read_only_models(tmp_path):
+    models, work = tmp_path / "models", tmp_path / "work"
+    models.mkdir()
+    work.mkdir()
+    cfg = _edge_cfg(runtime="container", container_engine="podman")
+    binds = [Bind(ROOT / "src/edgedrive/edge", GUEST_EDGE), Bind(models, "/models"), Bind(work, "/data", True)]
+    cmd = containers.run_command(cfg, "localhost/edge:abc", ["-m", "edgedrive.edge.server", "--port", "0"], binds)
+    if shutil.which("runc"):
+        assert cmd[1:3] == ["--runtime", "runc"]  # crun fails on rlimits and cgroups here
+    i = cmd.index("run")
+    opts, (image, *argv) = cmd[i:cmd.index("localhost/edge:abc")], cmd[cmd.index("localhost/edge:abc"):]
+    assert image == "localhost/edge:abc" and argv == ["-m", "edgedrive.edge.server", "--port", "0"]
+    assert {"--rm", "-i"} <= set(opts) and opts[opts.index("--platform") + 1] == "linux/arm64"
+    assert opts[opts.index("--network") + 1] == "host"  # the server prints the port it bound
+    assert opts[opts.index("--entrypoint") + 1] == "python"
+    assert f"QEMU_CPU={cfg.qemu_cpu}" in opts
+    ulimits = [opts[k + 1].split("=")[0] for k, o in enumerate(opts) if o == "--ulimit"]
+    assert ulimits == ["nofile", "nproc"]
+    volumes = [opts[k + 1] for k, o in enumerate(opts) if o == "--volume"]
+    assert f"{containers.pi_cpuinfo()}:/proc/cpuinfo:ro" in volumes
+    assert containers.pi_cpuinfo().read_text() == PI4_CPUINFO
+    assert f"{models}:/models:ro" in volumes and f"{work}:/data:rw,U" in volumes
+    assert not any(GUEST_EDGE in v for v in volumes)  # the image carries its own edge code
+
+
+def test_unknown_or_missing_engine_is_a_clear_error(monkeypatch):
+    with pytest.raises(containers.ContainerError, match="unknown container engine 'lxc'"):
+        containers.engine_prefix("lxc")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    with pytest.raises(containers.ContainerError, match="docker is not installed"):
+        containers.engine_prefix("docker")
+
+
+def test_ulimit_args_are_explicit_and_bounded():
+    args = containers.ulimit_args()
+    assert args[0::2] == ["--ulimit", "--ulimit"]
+    for spec in args[1::2]:
+        name, value = spec.split("=")
+        soft, hard = map(int, value.split(":"))
+        assert name in ("nofile", "nproc") and 0 < soft == hard <= containers.ULIMIT_CAP
+
+
+def test_pip_config_paths_finds_local_indexes_and_wheel_folders(tmp_path):
+    conf = tmp_path / "pip.conf"
+    conf.write_text(
+        "[global]\nfind-links = /opt/wheels\nextra-index-url = file:///opt/pypi/simple https://pypi.org/simple\n"
+        "constraint = /etc/xdg/pip/constraints.txt\ntimeout = 60\n"
+    )
+    assert containers._pip_config_paths([conf]) == [
+        Path("/opt/wheels"), Path("/opt/pypi/simple"), Path("/etc/xdg/pip/constraints.txt")
+    ]
+
+
+def test_build_mounts_are_read_only_and_existing():
+    mounts = containers.build_mounts()
+    assert mounts[0::2] == ["--volume"] * (len(mounts) // 2)
+    for spec in mounts[1::2]:
+        host, guest, mode = spec.split(":")
+        assert host == guest and mode == "ro" and Path(host).exists()
+
+
+def test_content_hash_follows_the_bytes(tmp_path):
+    f = tmp_path / "Dockerfile"
+    f.write_text("FROM a\n")
+    first = containers.content_hash("base", f)
+    assert containers.content_hash("base", f) == first
+    f.write_text("FROM b\n")
+    assert containers.content_hash("base", f) != first
+    assert containers.content_hash("other", f) != containers.content_hash("base", f)
+
+
+def test_compose_stack_wiring():
+    stack = yaml.safe_load((ROOT / "docker/compose.yaml").read_text())
+    services = stack["services"]
+    assert set(services) == {"postgres", "mlflow", "pipeline", "edge"}
+    server = " ".join(services["mlflow"]["command"])
+    assert "--backend-store-uri postgresql+psycopg2://mlflow:" in server and "@postgres:5432/mlflow" in server
+    assert "--serve-artifacts --artifacts-destination /mlartifacts" in server  # proxied artifact storage
+    assert "mlartifacts:/mlartifacts" in services["mlflow"]["volumes"]
+    assert services["mlflow"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert services["pipeline"]["environment"]["MLFLOW_TRACKING_URI"] == "http://mlflow:5000"
+    assert "..:/work" in services["pipeline"]["volumes"]  # DVC's cache and the outputs stay on the host
+    edge = services["edge"]
+    assert edge["platform"] == "linux/arm64" and edge["environment"]["QEMU_CPU"] == "cortex-a72"
+    assert all(v.endswith(":ro") for v in edge["volumes"])
+    assert (ROOT / "docker/pi4-cpuinfo").read_text() == PI4_CPUINFO
+    for service in services.values():
+        if "build" in service:
+            assert (ROOT / service["build"]["dockerfile"]).is_file()
+
+
+# ---- real images, real containers ---------------------------------------------------------------------
+def _podman(*args, timeout=300):
+    return subprocess.run(
+        [*containers.engine_prefix("podman"), *args], capture_output=True, text=True, timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+@pytest.fixture(scope="session")
+def edge_image():
+    """The arm64 edge image built from this checkout (podman reuses unchanged layers)."""
+    cfg = _edge_cfg()
+    base = containers.local_base(cfg, "podman", "arm64")
+    tag = containers.edge_image_tag(cfg, "podman", base)
+    info = containers.build_image("podman", containers.EDGE_DOCKERFILE, tag, platform="linux/arm64", base_image=base)
+    print(f"\nedge image {tag}: {info['size_bytes'] / 1e6:.0f} MB, build {info['build_s']:.0f} s")
+    return info
+
+
+@pytest.fixture(scope="session")
+def pipeline_image():
+    cfg = _edge_cfg()
+    base = containers.local_base(cfg, "podman", "amd64")
+    info = containers.build_image(
+        "podman", containers.PIPELINE_DOCKERFILE, f"{containers.PIPELINE_IMAGE}:test", platform="linux/amd64",
+        base_image=base, build_args={"TORCH_INDEX_URL": ""},
+    )
+    print(f"\npipeline image: {info['size_bytes'] / 1e6:.0f} MB, build {info['build_s']:.0f} s")
+    return info
+
+
+@pytest.mark.slow
+def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packages(edge_image):
+    proc = _podman("image", "inspect", edge_image["tag"])
+    assert proc.returncode == 0, proc.stderr
+    (meta,) = json.loads(proc.stdout)
+    assert meta["Architecture"] == "arm64"
+    assert meta["Config"]["User"] == "10001"
+    assert "7000/tcp" in meta["Config"]["ExposedPorts"]
+    assert meta["Config"]["Entrypoint"] == ["python", "-m", "edgedrive.edge.server"]
+    health = meta.get("HealthConfig") or meta["Config"].get("Healthcheck")
+    assert health and health["Test"][-3:] == ["python", "-m", "edgedrive.edge.health"]
+    script = (
+        "import importlib.util, json, platform, numpy, onnxruntime; "
+        "print(json.dumps({'machine': platform.machine(), 'numpy': numpy.__version__, "
+        "'onnxruntime': onnxruntime.__version__, "
+        "'torch': importlib.util.find_spec('torch') is not None, "
+        "'edgedrive_mlflow': importlib.util.find_spec('mlflow') is not None}))"
+    )
+    cfg = _edge_cfg(runtime="container")
+    cmd = containers.run_command(cfg, edge_image["tag"], ["-c", script], [])
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    pins = dict(line.split("==") for line in (ROOT / "docker/edge-requirements.txt").read_text().split("\n")
+                if line and not line.startswith("#"))
+    assert seen == {"machine": "aarch64", "numpy": pins["numpy"], "onnxruntime": pins["onnxruntime"],
+                    "torch": False, "edgedrive_mlflow": False}
+    # the health check, run in the container: nothing listens yet
+    cmd = containers.run_command(cfg, edge_image["tag"], ["-m", "edgedrive.edge.health"], [])
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 1 and "nothing listens on port 7000" in proc.stderr
+
+
+@pytest.mark.slow
+def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_repo, edge_image, tmp_path):
+    """One requirements list, so the image and the emulated Pi cannot drift: bit-identical means."""
+    from edgedrive.dataset import load_dataset
+    from edgedrive.edge_eval import run_batch
+
+    cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
+    _, episodes = load_dataset(smoke_repo / cfg.paths.dataset)
+    pixels, nav = episodes[0]["pixels"][:8], episodes[0]["nav"][:8]
+    bundle = smoke_repo / cfg.paths.onnx / "int8"
+    with tempfile.TemporaryDirectory(prefix="edge-batch-") as tmp:
+        work = Path(tmp)
+        np.savez(work / "in.npz", pixels=pixels, nav=nav, episode=np.zeros(len(nav), np.int32))
+        container = run_batch(dataclasses.replace(cfg.edge, runtime="container", image=edge_image["tag"]),
+                              bundle, work, "int8", 1)
+        rootfs = run_batch(dataclasses.replace(cfg.edge, runtime="rootfs"), bundle, work, "int8", 1)
+    assert container["means"].shape == (len(nav), 2)
+    np.testing.assert_array_equal(container["means"], rootfs["means"])
+
+
+@pytest.mark.slow
+def test_smoke_pil_episode_with_the_arm64_container_as_edge_node(smoke_repo, edge_image):
+    from edgedrive.pil import run_pil
+
+    cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
+    paths = {f.name: str(smoke_repo / getattr(cfg.paths, f.name)) for f in dataclasses.fields(cfg.paths)}
+    cfg = dataclasses.replace(
+        cfg,
+        paths=dataclasses.replace(cfg.paths, **paths),
+        edge=dataclasses.replace(cfg.edge, runtime="container", image=edge_image["tag"]),
+        pil=dataclasses.replace(cfg.pil, episodes=1),
+    )
+    report = run_pil(cfg)
+    assert report["runtime"] == "container" and report["emulated"]
+    (episode,) = report["episodes"]
+    host = json.loads((smoke_repo / "metrics/generate_dataset.json").read_text())["episodes"][0]
+    # the same seed and the same sampling noise as the host's episode 0: the container drives like it
+    assert episode["distance_m"] == pytest.approx(host["distance_m"], rel=0.05)
+    lat = report["latency"]
+    assert lat["loop_ms_median"] >= lat["edge_compute_ms_median"] > 0 and lat["comm_ms_median"] >= 0
+    rootfs = json.loads((smoke_repo / "metrics/pil.json").read_text())["latency"]
+    print(f"\nPIL loop latency (emulated, smoke models): container {lat['loop_ms_median']:.1f} ms "
+          f"(comm {lat['comm_ms_median']:.2f}), rootfs {rootfs['loop_ms_median']:.1f} ms "
+          f"(comm {rootfs['comm_ms_median']:.2f})")
+
+
+@pytest.mark.slow
+def test_pipeline_image_runs_a_stage_on_the_mounted_repository(smoke_repo, pipeline_image, tmp_path):
+    proc = _podman("image", "inspect", pipeline_image["tag"])
+    (meta,) = json.loads(proc.stdout)
+    assert meta["Architecture"] == "amd64" and meta["Config"]["User"] == "1000"
+    assert meta["Config"]["Cmd"] == ["dvc", "repro"] and meta["Config"]["WorkingDir"] == "/work"
+    repo = tmp_path / "repo"
+    shutil.copytree(smoke_repo, repo, symlinks=True)
+    for out in ("data/frames", "metrics/collect.json"):
+        path = repo / out
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    # U: the repository copy is handed to the image's user (uid 1000), as `-u $(id -u)` does for a user
+    proc = _podman(
+        "run", "--rm", "--network", "host", *containers.ulimit_args(), "--volume", f"{repo}:/work:U",
+        pipeline_image["tag"], "sh", "-c",
+        "python -c 'import torch; print(torch.__version__)' && dvc repro --force --single-item collect",
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "2.13.0" in proc.stdout
+    collect = json.loads((repo / "metrics/collect.json").read_text())  # written on the host's side
+    assert collect["frames"] == yaml.safe_load((repo / "params.yaml").read_text())["collect"]["frames"]
+    assert (repo / "mlflow.db").is_file()  # MLflow's local store lives on the host too
