@@ -60,6 +60,8 @@ stages:
     plots:
       - ${paths.plots}/train_ppo/iterations.csv:
           cache: false
+      - ${paths.plots}/train_ppo/selection.csv:
+          cache: false
 
   export:
     cmd: python pipeline/export.py
@@ -220,3 +222,7 @@ plots:
       x: episodes
       y:
         ${paths.plots}/train_ppo/iterations.csv: sigma
+  - PPO selection rounds (mean reward of the fixed selection episodes):
+      x: frames
+      y:
+        ${paths.plots}/train_ppo/selection.csv: reward

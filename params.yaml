@@ -84,6 +84,8 @@ ppo:
   - 0.5
   checkpoint_every_iterations: 5
   eval_episodes: 3
+  select_every_iterations: 8
+  select_episodes: 5
   seed: 0
 export:
   opset: 17

@@ -39,6 +39,8 @@ stages:
       plots:
         - ${paths.seeds}/${item}/plots/train_ppo/iterations.csv:
             cache: false
+        - ${paths.seeds}/${item}/plots/train_ppo/selection.csv:
+            cache: false
         - ${paths.seeds}/${item}/reports/ppo_learning_curves.png:
             cache: false
 

@@ -71,6 +71,15 @@ def test_repro_writes_every_declared_output(smoke_repo):
     assert not (smoke_repo / "checkpoints/ppo/last.pt").exists()
     rows = (smoke_repo / "plots/train_ppo/iterations.csv").read_text().splitlines()
     assert rows[0].startswith("iteration,frames,episodes,sigma") and len(rows) == 1 + ppo["iterations"]
+    # smoke selects every iteration: one round each, and the kept policy is the best round's
+    import csv
+
+    with (smoke_repo / "plots/train_ppo/selection.csv").open() as fh:
+        rounds = list(csv.DictReader(fh))
+    assert [int(r["iteration"]) for r in rounds] == list(range(1, ppo["iterations"] + 1))
+    best = max(rounds, key=lambda r: float(r["reward"]))
+    assert ppo["selection_rounds"] == len(rounds) and ppo["selected_iteration"] == int(best["iteration"])
+    assert ppo["selected_reward"] == pytest.approx(float(best["reward"]), rel=1e-5)
 
 
 def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
@@ -130,6 +139,7 @@ def test_interrupted_train_ppo_leaves_outputs_and_resumes(smoke_repo, tmp_path):
     assert "resumed from checkpoint" in resumed.stderr
     metrics = json.loads((repo / "metrics/train_ppo.json").read_text())
     assert metrics["frames"] == 256 * 12
+    assert metrics["selection_rounds"] == metrics["iterations"]  # the rounds before the stop were kept
     assert not ckpt.exists()
 
 

@@ -90,3 +90,15 @@ def test_torchrl_gae_as_configured_matches_reference(lmbda, seed):
     )
     np.testing.assert_allclose(td["advantage"].squeeze(-1).numpy(), adv, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(td["value_target"].squeeze(-1).numpy(), target, rtol=1e-4, atol=1e-4)
+
+
+def test_selection_score_and_best_round_known_answers():
+    from edgedrive.ppo import best_round, selection_score
+
+    assert selection_score([{"reward": 10.0}, {"reward": 20.0}, {"reward": 0.0}]) == 10.0
+    with pytest.raises(ValueError):
+        selection_score([])
+    rounds = [{"iteration": 8, "reward": 5.0}, {"iteration": 16, "reward": 9.0}, {"iteration": 24, "reward": 9.0},
+              {"iteration": 32, "reward": 7.0}]
+    assert best_round(rounds)["iteration"] == 16  # the earliest of equals
+    assert best_round([]) is None

@@ -25,6 +25,8 @@ ppo:
   critic_hidden: [64, 64]
   checkpoint_every_iterations: 1
   eval_episodes: 1
+  select_every_iterations: 1
+  select_episodes: 1
 export:
   parity_frames: 16
 dataset:

@@ -22,4 +22,11 @@ latent_clip: 5.0
 nav_scale: [10.0, 1.0, 1.0, 3.0, 0.5]
 checkpoint_every_iterations: 5
 eval_episodes: 3
+# Keep the best policy, not the last: PPO's driving oscillates from one iteration to the next (the
+# first 400k-frame run ended on an iterate that completed 2 of 10 evaluation routes where it had
+# driven 400+ m per episode a few iterations before). Every 8 iterations (16k frames) the policy drives
+# 5 selection episodes (fixed seeds, disjoint from the final evaluation's and generate_dataset's; about
+# 10 s a round) and the best mean reward is kept.
+select_every_iterations: 8
+select_episodes: 5
 seed: 0

@@ -182,6 +182,11 @@ class PpoConfig:
     """Iterations between resumable checkpoints."""
     eval_episodes: int
     """Evaluation episodes (from the route's start, σ = sigma_min) after training."""
+    select_every_iterations: int
+    """Every this many iterations the policy drives ``select_episodes`` selection episodes (fixed seeds of
+    their own, σ = sigma_min) and the best by mean reward is the one kept; 0 keeps the last policy."""
+    select_episodes: int
+    """Episodes per selection round."""
     seed: int
     """Seed of the networks and the environments."""
 
@@ -390,6 +395,7 @@ def _positive(cfg: Config) -> dict[str, float]:
         "ppo.sigma_decay_every_episodes": cfg.ppo.sigma_decay_every_episodes,
         "ppo.latent_clip": cfg.ppo.latent_clip,
         "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
+        "ppo.select_episodes": cfg.ppo.select_episodes,
         "export.opset": cfg.export.opset,
         "export.parity_frames": cfg.export.parity_frames,
         "export.parity_atol": cfg.export.parity_atol,
@@ -446,6 +452,10 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {cfg.quantize.float_output_layer}")
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
+    if cfg.ppo.select_every_iterations < 0:
+        raise ConfigError(f"ppo.select_every_iterations must be >= 0 (0: keep the last policy), got {cfg.ppo.select_every_iterations}")
+    if cfg.vae.class_weight_power < 0:
+        raise ConfigError(f"vae.class_weight_power must be >= 0, got {cfg.vae.class_weight_power}")
     if cfg.vae.kl_weight < 0:
         raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
     choices = {

@@ -223,7 +223,8 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
 
     ckpt_path = Path(cfg.paths.ppo_checkpoint) / "last.pt"
     fp = fingerprint(cfg, cfg.paths.vae)
-    state = {"iteration": 0, "frames": 0, "episodes": 0, "history": []}
+    state = {"iteration": 0, "frames": 0, "episodes": 0, "history": [], "selection": []}
+    best_actor: dict | None = None
     if ckpt_path.is_file():
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if ckpt.get("format") == CHECKPOINT_FORMAT and ckpt.get("fingerprint") == fp:
@@ -232,13 +233,17 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
             optim.load_state_dict(ckpt["optim"])
             torch.set_rng_state(ckpt["torch_rng"])
             state = ckpt["state"]
+            best_actor = ckpt.get("best_actor")
             log.info("resumed from checkpoint %s at iteration %d (%d frames)", ckpt_path, state["iteration"], state["frames"])
         else:
             log.info("ignoring checkpoint %s: it belongs to another config or VAE", ckpt_path)
     agent.scale.set(sigma_schedule(state["episodes"], p.sigma_start, p.sigma_decay, p.sigma_decay_every_episodes, p.sigma_min))
 
+    state.setdefault("selection", [])
     remaining = p.total_frames - state["frames"]
     import mlflow
+
+    selector = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval() if p.select_every_iterations > 0 else None
 
     if remaining > 0:
         collector = make_collector(cfg, agent.policy, remaining)
@@ -300,14 +305,69 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                             row["iteration"], row["frames"], row["episodes"], sigma_used,
                             row.get("episode_reward", math.nan), row.get("episode_distance", math.nan), row["frames_per_s"],
                         )
+                    if selector is not None and state["iteration"] % p.select_every_iterations == 0:
+                        best_actor = _selection_round(cfg, agent, selector, state, best_actor)
                     if state["iteration"] % p.checkpoint_every_iterations == 0:
-                        _save_checkpoint(ckpt_path, agent, optim, state, fp)
+                        _save_checkpoint(ckpt_path, agent, optim, state, fp, best_actor)
         finally:
             collector.shutdown()
-    return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path}
+    if selector is not None and (not state["selection"] or state["selection"][-1]["iteration"] != state["iteration"]):
+        best_actor = _selection_round(cfg, agent, selector, state, best_actor)  # the last policy competes too
+    selected = best_round(state["selection"])
+    if best_actor is not None and selected is not None:
+        agent.actor_mean.load_state_dict(best_actor)
+        log.info("kept the policy of iteration %d (%d frames): selection mean reward %.2f, distance %.1f m",
+                 selected["iteration"], selected["frames"], selected["reward"], selected["distance_m"])
+    return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path, "selected": selected}
 
 
-def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str) -> None:
+SELECTION_SEED_OFFSET = 2 * 10**6
+"""Selection episodes use seeds ppo.seed + this + k: disjoint from the final evaluation's (ppo.seed +
+10**6 + k) and from generate_dataset's (dataset.seed + k)."""
+
+
+def selection_score(episodes: list[dict]) -> float:
+    """A selection round's score: the mean episode reward (distance, speed, centring and heading in one)."""
+    if not episodes:
+        raise ValueError("a selection round needs at least one episode")
+    return float(np.mean([e["reward"] for e in episodes]))
+
+
+def best_round(rounds: list[dict]) -> dict | None:
+    """The round with the highest score; the earliest among equals (fewer frames for the same driving)."""
+    best = None
+    for r in rounds:
+        if best is None or r["reward"] > best["reward"]:
+            best = r
+    return best
+
+
+@torch.no_grad()
+def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, best_actor: dict | None) -> dict | None:
+    """Drive the selection episodes with the current policy; record the round in ``state["selection"]``
+    and return the best policy's weights so far (a copy of the current ones when it is the best)."""
+    import mlflow
+
+    p = cfg.ppo
+    episodes = evaluate(cfg, agent, encoder, p.select_episodes, p.sigma_min, seed=p.seed + SELECTION_SEED_OFFSET)
+    row = {
+        "iteration": state["iteration"],
+        "frames": state["frames"],
+        "reward": selection_score(episodes),
+        "distance_m": float(np.mean([e["distance_m"] for e in episodes])),
+        "completed": int(sum(e["completed"] for e in episodes)),
+        "mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
+    }
+    previous = best_round(state["selection"])
+    state["selection"].append(row)
+    mlflow.log_metrics({f"select/{k}": float(v) for k, v in row.items() if k not in ("iteration", "frames")},
+                       step=state["iteration"])
+    if previous is None or best_actor is None or row["reward"] > previous["reward"]:
+        return {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
+    return best_actor
+
+
+def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str, best_actor: dict | None = None) -> None:
     with atomic.target(path) as tmp:
         torch.save(
             {
@@ -318,6 +378,7 @@ def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str) -> N
                 "optim": optim.state_dict(),
                 "torch_rng": torch.get_rng_state(),
                 "state": state,
+                "best_actor": best_actor,
             },
             tmp,
         )
@@ -423,6 +484,16 @@ def history_csv(history: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+SELECTION_COLUMNS = ("iteration", "frames", "reward", "distance_m", "completed", "mean_abs_offset_m")
+
+
+def selection_csv(rounds: list[dict]) -> str:
+    lines = [",".join(SELECTION_COLUMNS)]
+    for row in rounds:
+        lines.append(",".join(f"{row[c]:.6g}" for c in SELECTION_COLUMNS))
+    return "\n".join(lines) + "\n"
+
+
 def train_and_record(cfg: Config) -> dict:
     """Train (resuming when a checkpoint matches), evaluate, and write the policy, its metrics, the
     per-iteration CSV and the learning-curve PNG; log them to the active MLflow run. The metrics."""
@@ -451,14 +522,26 @@ def train_and_record(cfg: Config) -> dict:
         "eval_completed": int(sum(e["completed"] for e in episodes)),
         "eval_mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
     }
+    selected = result.get("selected")
+    if selected is not None:
+        metrics.update(
+            {
+                "selection_rounds": len(state["selection"]),
+                "selected_iteration": selected["iteration"],
+                "selected_frames": selected["frames"],
+                "selected_reward": selected["reward"],
+                "selected_distance_m": selected["distance_m"],
+            }
+        )
     plots = Path(cfg.paths.plots) / "train_ppo"
     curves = Path(cfg.paths.reports) / "ppo_learning_curves.png"
     atomic.write_text(plots / "iterations.csv", history_csv(history))
+    atomic.write_text(plots / "selection.csv", selection_csv(state["selection"]))
     plot_history(history, curves)
     save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
     atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
     mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
-    for artifact in (plots / "iterations.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
+    for artifact in (plots / "iterations.csv", plots / "selection.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
         mlflow.log_artifact(str(artifact))
     result["checkpoint"].unlink(missing_ok=True)  # finished: the next run starts afresh
     log.info("train_ppo done: %s", metrics)
