@@ -6,8 +6,7 @@
 # need this file.
 ARG BASE_IMAGE
 FROM ${BASE_IMAGE}
-SHELL ["/bin/sh", "-ec"]
-RUN rm -f /usr/lib/python3*/EXTERNALLY-MANAGED \
+RUN set -e; rm -f /usr/lib/python3*/EXTERNALLY-MANAGED \
     && ln -sf /usr/bin/python3 /usr/local/bin/python \
     && { command -v pip >/dev/null || ln -sf /usr/bin/pip3 /usr/local/bin/pip; } \
     && python --version && pip --version

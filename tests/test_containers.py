@@ -67,7 +67,7 @@ def test_ulimit_args_are_explicit_and_bounded():
     for spec in args[1::2]:
         name, value = spec.split("=")
         soft, hard = map(int, value.split(":"))
-        assert name in ("nofile", "nproc") and 0 < soft == hard <= containers.ULIMIT_CAP
+        assert name in ("nofile", "nproc") and 0 < soft == hard <= containers.ULIMIT_CAPS[name]
 
 
 def test_pip_config_paths_finds_local_indexes_and_wheel_folders(tmp_path):
@@ -159,7 +159,7 @@ def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packa
     assert meta["Config"]["User"] == "10001"
     assert "7000/tcp" in meta["Config"]["ExposedPorts"]
     assert meta["Config"]["Entrypoint"] == ["python", "-m", "edgedrive.edge.server"]
-    health = meta.get("HealthConfig") or meta["Config"].get("Healthcheck")
+    health = meta.get("Healthcheck") or meta["Config"].get("Healthcheck")  # podman: top level
     assert health and health["Test"][-3:] == ["python", "-m", "edgedrive.edge.health"]
     script = (
         "import importlib.util, json, platform, numpy, onnxruntime; "

@@ -70,7 +70,10 @@ ROOTFS_IMAGE = "localhost/edgedrive-rootfs"
 AMD64_PACKAGES = ("python3", "python3-pip", "python3-venv", "git", "ca-certificates")
 # What the arm64 base leaves out of the emulated Pi's rootfs: the edge venv and code belong to the image.
 ARM64_EXCLUDE = ("./opt/edge-venv", "./opt/edgedrive", "./etc/edgedrive", "./models", "./.complete")
-ULIMIT_CAP = 1048576
+ULIMIT_CAPS = {"nofile": 65536, "nproc": 4096}
+"""Upper bounds of the explicit ulimits. Seen here: runc refuses nproc=65536 (and the hard limit,
+96362: "error setting rlimit type 6: operation not permitted") where 32768 works; the edge node and a
+build step need a few processes, not thousands."""
 
 
 class ContainerError(RuntimeError):
@@ -92,11 +95,11 @@ def engine_prefix(engine: str) -> list[str]:
 
 
 def ulimit_args() -> list[str]:
-    """Explicit ``--ulimit``s for nofile and nproc: this process's hard limits, capped."""
+    """Explicit ``--ulimit``s for nofile and nproc: this process's hard limits, capped (see ULIMIT_CAPS)."""
     args = []
     for name, which in (("nofile", resource.RLIMIT_NOFILE), ("nproc", resource.RLIMIT_NPROC)):
-        hard = resource.getrlimit(which)[1]
-        value = ULIMIT_CAP if hard == resource.RLIM_INFINITY else min(hard, ULIMIT_CAP)
+        hard, cap = resource.getrlimit(which)[1], ULIMIT_CAPS[name]
+        value = cap if hard == resource.RLIM_INFINITY else min(hard, cap)
         args += ["--ulimit", f"{name}={value}:{value}"]
     return args
 
@@ -254,11 +257,10 @@ def local_base(cfg: EdgeConfig, engine: str, arch: str) -> str:
         exclude, recipe = ("./.complete",), rootfs.name
     else:
         raise ContainerError(f"no local base for arch {arch!r}: arm64 or amd64")
-    digest = content_hash(recipe, arch, LOCAL_BASE_DOCKERFILE, *exclude)[:12]
-    tag = f"{BASE_IMAGE}:{arch}-{digest}"
+    raw = f"{ROOTFS_IMAGE}:{arch}-{content_hash(recipe, arch, *exclude)[:12]}"
+    tag = f"{BASE_IMAGE}:{arch}-{content_hash(raw, LOCAL_BASE_DOCKERFILE)[:12]}"
     if image_exists(engine, tag):
         return tag
-    raw = f"{ROOTFS_IMAGE}:{arch}-{digest}"
     if not image_exists(engine, raw):
         import_rootfs(engine, rootfs, arch, raw, exclude)
     build_image(engine, LOCAL_BASE_DOCKERFILE, tag, platform=PLATFORMS[arch], base_image=raw, host_config=False)
@@ -274,7 +276,8 @@ def build_image(engine: str, dockerfile: Path, tag: str, *, platform: str, base_
     for extra in extra_tags:
         args += ["-t", extra]
     if engine == "podman":
-        args += ulimit_args()
+        # docker's image format: OCI has no HEALTHCHECK (podman drops it with a warning)
+        args += ["--format", "docker", *ulimit_args()]
     all_args = {**(build_args_from_env() if host_config else {}), **(build_args or {})}
     if base_image:
         all_args["BASE_IMAGE"] = base_image
