@@ -81,12 +81,26 @@ def test_pip_config_paths_finds_local_indexes_and_wheel_folders(tmp_path):
     ]
 
 
-def test_build_mounts_are_read_only_and_existing():
-    mounts = containers.build_mounts()
+def test_build_mounts_are_read_only_and_existing(tmp_path):
+    mounts = containers.build_mounts(tmp_path)
     assert mounts[0::2] == ["--volume"] * (len(mounts) // 2)
-    for spec in mounts[1::2]:
-        host, guest, mode = spec.split(":")
-        assert host == guest and mode == "ro" and Path(host).exists()
+    specs = [m.split(":") for m in mounts[1::2]]
+    assert all(mode == "ro" and Path(host).exists() for host, _, mode in specs)
+    assert [host for host, guest, _ in specs if guest == "/etc/pip.conf"] == [str(tmp_path / "pip.conf")]
+    assert all(host == guest for host, guest, _ in specs if guest != "/etc/pip.conf")
+
+
+def test_build_pip_conf_merges_the_host_config_and_our_environment(tmp_path):
+    import configparser
+
+    conf = tmp_path / "pip.conf"
+    conf.write_text("[global]\ncert = /etc/ssl/certs/ca.crt\nextra-index-url = file:///opt/pypi/simple\n")
+    text = containers.build_pip_conf([conf], {"PIP_FIND_LINKS": "/opt/wheels", "PIP_DEFAULT_TIMEOUT": "180",
+                                               "HOME": "/root", "PIP_EMPTY": ""})
+    merged = configparser.ConfigParser()
+    merged.read_string(text)
+    assert dict(merged["global"]) == {"cert": "/etc/ssl/certs/ca.crt", "extra-index-url": "file:///opt/pypi/simple",
+                                      "find-links": "/opt/wheels", "default-timeout": "180"}
 
 
 def test_content_hash_follows_the_bytes(tmp_path):

@@ -29,6 +29,7 @@ import argparse
 import configparser
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import os
@@ -36,6 +37,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -153,11 +155,32 @@ def _pip_config_paths(files: Sequence[Path]) -> list[Path]:
     return paths
 
 
-def build_mounts() -> list[str]:
+def build_pip_conf(configs: Sequence[Path], env: Mapping[str, str]) -> str:
+    """One pip.conf for the build: the host's config files merged, plus what our environment sets
+    (PIP_FIND_LINKS, PIP_EXTRA_INDEX_URL, ...), which a build does not inherit. The host's local
+    wheels matter: torch's CPU build is one, and PyPI's torch of the same version is a CUDA build."""
+    merged = configparser.ConfigParser()
+    for path in configs:
+        try:
+            merged.read(path)
+        except configparser.Error:
+            continue
+    if not merged.has_section("global"):
+        merged.add_section("global")
+    for key, value in env.items():
+        if key.startswith("PIP_") and value:
+            merged["global"][key[4:].lower().replace("_", "-")] = value
+    out = io.StringIO()
+    merged.write(out)
+    return out.getvalue()
+
+
+def build_mounts(work: Path | None = None) -> list[str]:
     """``--volume`` flags (read-only) for the host's pip configuration and what it names: local
-    indexes, wheel folders, the constraints file, and the CA bundle (it may hold a proxy's CA)."""
+    indexes, wheel folders, the constraints file, and the CA bundle (it may hold a proxy's CA). With
+    ``work``, the merged config (:func:`build_pip_conf`) is written there and mounted as /etc/pip.conf."""
     configs = [p for p in (Path("/etc/pip.conf"), Path("/etc/xdg/pip/pip.conf")) if p.is_file()]
-    wanted = [*configs, *_pip_config_paths(configs)]
+    wanted = [*_pip_config_paths(configs)] + ([] if work else configs)
     if Path("/etc/xdg/pip").is_dir():
         wanted.append(Path("/etc/xdg/pip"))
     for var in ("PIP_FIND_LINKS", "PIP_CONSTRAINT"):
@@ -171,6 +194,10 @@ def build_mounts() -> list[str]:
         if path.exists() and path not in seen and not any(p in seen for p in path.parents):
             seen.add(path)
             out += ["--volume", f"{path}:{path}:ro"]
+    if work is not None:
+        conf = Path(work) / "pip.conf"
+        conf.write_text(build_pip_conf(configs, os.environ))
+        out += ["--volume", f"{conf}:/etc/pip.conf:ro"]
     return out
 
 
@@ -283,9 +310,11 @@ def build_image(engine: str, dockerfile: Path, tag: str, *, platform: str, base_
         all_args["BASE_IMAGE"] = base_image
     for key, value in all_args.items():
         args += ["--build-arg", f"{key}={value}"]
-    if host_config and engine == "podman":  # docker build has no --volume
-        args += build_mounts()
-    seconds = _stream(f"{engine} build {dockerfile.name} → {tag} ({platform})", [*engine_prefix(engine), *args, str(REPO)])
+    with tempfile.TemporaryDirectory(prefix="edgedrive-build-") as work:
+        if host_config and engine == "podman":  # docker build has no --volume
+            args += build_mounts(Path(work))
+        seconds = _stream(f"{engine} build {dockerfile.name} → {tag} ({platform})",
+                          [*engine_prefix(engine), *args, str(REPO)])
     return {"tag": tag, "platform": platform, "build_s": round(seconds, 1), "size_bytes": image_size(engine, tag)}
 
 
