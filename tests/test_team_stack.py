@@ -10,6 +10,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -56,9 +57,12 @@ def postgres(tmp_path_factory):
     """A PostgreSQL server on a free loopback port with a database ``mlflow``, run as the postgres user
     (the server refuses root); its data in a temporary folder."""
     bindir = _postgres_bin()
-    data = tmp_path_factory.mktemp("pgdata")
-    sock = tmp_path_factory.mktemp("pgsock")
-    for d in (data, sock):
+    # directly under /tmp: pytest's own temporary folders are root's (0700), which postgres cannot enter
+    top = Path(tempfile.mkdtemp(prefix="edgedrive-pg-"))
+    data, sock = top / "data", top / "sock"
+    data.mkdir()
+    sock.mkdir()
+    for d in (top, data, sock):
         shutil.chown(d, "postgres", "postgres")
         d.chmod(0o700)
     as_pg = ["runuser", "-u", "postgres", "--"]
@@ -79,6 +83,7 @@ def postgres(tmp_path_factory):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+        shutil.rmtree(top, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
