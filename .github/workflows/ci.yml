@@ -28,7 +28,9 @@ jobs:
           path: ${{ env.EDGEDRIVE_CACHE }}
           key: edgedrive-${{ runner.os }}-${{ hashFiles('pyproject.toml', 'scripts/dev', 'docker/edge-requirements.txt', 'src/edgedrive/emulator.py') }}
       - name: Tests (the README's test command, the same as .ci/run)
-        run: sudo --preserve-env=PIP_EXTRA_INDEX_URL,EDGEDRIVE_CACHE,PATH bash scripts/dev test
+        # as root: podman (rootful), PostgreSQL under its own user and the emulated Pi's chroot. sudo's
+        # secure_path would drop setup-python's interpreter, so PATH is passed explicitly.
+        run: sudo env "PATH=$PATH" "PIP_EXTRA_INDEX_URL=$PIP_EXTRA_INDEX_URL" "EDGEDRIVE_CACHE=$EDGEDRIVE_CACHE" bash scripts/dev test
       - name: Smoke pipeline, every stage through gate (a failed gate fails the build)
         run: |
           bash scripts/dev shell -c 'python -m edgedrive compose experiment=smoke && dvc repro'
