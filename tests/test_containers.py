@@ -146,7 +146,7 @@ def edge_image():
     """The arm64 edge image built from this checkout (podman reuses unchanged layers)."""
     cfg = _edge_cfg()
     base = containers.local_base(cfg, "podman", "arm64")
-    tag = containers.edge_image_tag(cfg, "podman", base)
+    tag = containers.edge_image_tag(base)
     info = containers.build_image("podman", containers.EDGE_DOCKERFILE, tag, platform="linux/arm64", base_image=base)
     print(f"\nedge image {tag}: {info['size_bytes'] / 1e6:.0f} MB, build {info['build_s']:.0f} s")
     return info

@@ -51,6 +51,7 @@ from edgedrive.emulator import (
     Bind,
     EmulatedPi,
     EmulatorError,
+    _run_step,
     cache_root,
     debian_mirror,
     read_stamp,
@@ -124,16 +125,14 @@ def image_size(engine: str, tag: str) -> int:
     return int(proc.stdout.strip())
 
 
-def _stream(what: str, cmd: list[str], **kwargs: Any) -> float:
-    """Run a build step with its output on our stderr; seconds it took."""
-    log.info("%s ...", what)
+def _stream(what: str, cmd: list[str]) -> float:
+    """Run a build step with the emulator's step runner (its output on our stderr); seconds it took."""
     t0 = time.monotonic()
-    proc = subprocess.run(cmd, stdin=kwargs.pop("stdin", subprocess.DEVNULL), stdout=2, stderr=2, **kwargs)
-    if proc.returncode != 0:
-        raise ContainerError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)[:600]}")
-    seconds = time.monotonic() - t0
-    log.info("%s done in %.0f s", what, seconds)
-    return seconds
+    try:
+        _run_step(what, cmd)
+    except EmulatorError as exc:
+        raise ContainerError(str(exc)) from None
+    return time.monotonic() - t0
 
 
 # ---- what a build may read from the host ---------------------------------------------------------
@@ -202,9 +201,9 @@ def build_mounts(work: Path | None = None) -> list[str]:
 
 
 def build_args_from_env() -> dict[str, str]:
-    """Proxy and index settings of our environment that the build's pip should also see."""
-    names = ("http_proxy", "https_proxy", "no_proxy", "HTTP_PROXY", "HTTPS_PROXY", "NO_PROXY",
-             "PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_DEFAULT_TIMEOUT")
+    """Our environment's proxy settings, passed as build arguments (predefined ones: every build step
+    sees them). pip's own settings reach the build through :func:`build_pip_conf` instead."""
+    names = ("http_proxy", "https_proxy", "no_proxy", "HTTP_PROXY", "HTTPS_PROXY", "NO_PROXY")
     return {k: os.environ[k] for k in names if k in os.environ}
 
 
@@ -318,7 +317,8 @@ def build_image(engine: str, dockerfile: Path, tag: str, *, platform: str, base_
     return {"tag": tag, "platform": platform, "build_s": round(seconds, 1), "size_bytes": image_size(engine, tag)}
 
 
-def edge_image_tag(cfg: EdgeConfig, engine: str, base: str) -> str:
+def edge_image_tag(base: str) -> str:
+    """The checkout's edge image tag: a hash of its base, Dockerfile, requirements and edge code."""
     digest = content_hash(base, EDGE_DOCKERFILE, DOCKER / "edge-requirements.txt", REPO / "src/edgedrive/edge")
     return f"{EDGE_IMAGE}:{digest[:12]}"
 
@@ -331,7 +331,7 @@ def ensure_edge_image(cfg: EdgeConfig, engine: str | None = None) -> str:
             raise ContainerError(f"edge.image {cfg.image} is not in {engine}'s image store (build or pull it)")
         return cfg.image
     base = local_base(cfg, engine, "arm64")
-    tag = edge_image_tag(cfg, engine, base)
+    tag = edge_image_tag(base)
     if not image_exists(engine, tag):
         build_image(engine, EDGE_DOCKERFILE, tag, platform=PLATFORMS["arm64"], base_image=base,
                     extra_tags=[f"{EDGE_IMAGE}:latest"])
