@@ -57,6 +57,7 @@ ppo:
   ppo_epochs: 4
   minibatch_size: 256
   lr: 0.0001
+  lr_final_fraction: 0.1
   gamma: 0.99
   lmbda: 0.95
   clip_epsilon: 0.2
@@ -84,8 +85,8 @@ ppo:
   - 0.5
   checkpoint_every_iterations: 5
   eval_episodes: 3
-  select_every_iterations: 8
-  select_episodes: 5
+  select_every_iterations: 12
+  select_episodes: 8
   seed: 0
 export:
   opset: 17

@@ -98,7 +98,7 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     assert [m.step for m in vae_epochs] == [1, 2] or [m.step for m in vae_epochs] == [0, 1]
     ppo_run = by_stage["train_ppo"].info.run_id
     iterations = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())["iterations"]
-    for key in ("charts/sigma", "charts/SPS", "losses/policy_loss", "losses/value_loss", "losses/approx_kl", "losses/clipfrac", "losses/entropy"):
+    for key in ("charts/sigma", "charts/learning_rate", "charts/SPS", "losses/policy_loss", "losses/value_loss", "losses/approx_kl", "losses/clipfrac", "losses/entropy"):
         assert len(client.get_metric_history(ppo_run, key)) == iterations, key
     artifacts = {a.path for a in client.list_artifacts(ppo_run)}
     assert {"iterations.csv", "ppo_learning_curves.png", "train_ppo.json"} <= artifacts

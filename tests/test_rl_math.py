@@ -98,7 +98,25 @@ def test_selection_score_and_best_round_known_answers():
     assert selection_score([{"reward": 10.0}, {"reward": 20.0}, {"reward": 0.0}]) == 10.0
     with pytest.raises(ValueError):
         selection_score([])
-    rounds = [{"iteration": 8, "reward": 5.0}, {"iteration": 16, "reward": 9.0}, {"iteration": 24, "reward": 9.0},
-              {"iteration": 32, "reward": 7.0}]
+    rounds = [{"iteration": 8, "completed": 1, "reward": 5.0}, {"iteration": 16, "completed": 1, "reward": 9.0},
+              {"iteration": 24, "completed": 1, "reward": 9.0}, {"iteration": 32, "completed": 1, "reward": 7.0}]
     assert best_round(rounds)["iteration"] == 16  # the earliest of equals
+    # completed routes rank first: a slower round that failed near the finish earns more reward
+    rounds.append({"iteration": 40, "completed": 2, "reward": 6.0})
+    assert best_round(rounds)["iteration"] == 40
     assert best_round([]) is None
+
+
+def test_linear_lr_known_answers():
+    from edgedrive.rl_math import linear_lr
+
+    assert linear_lr(0, 1000, 1e-3, 0.1) == pytest.approx(1e-3)
+    assert linear_lr(500, 1000, 1e-3, 0.1) == pytest.approx(0.55e-3)
+    assert linear_lr(1000, 1000, 1e-3, 0.1) == pytest.approx(1e-4)
+    assert linear_lr(1200, 1000, 1e-3, 0.1) == pytest.approx(1e-4)  # a batch past the end stays at the floor
+    assert linear_lr(700, 1000, 1e-3, 1.0) == pytest.approx(1e-3)  # 1 keeps it constant
+    assert linear_lr(1000, 1000, 1e-3, 0.0) == 0.0
+    with pytest.raises(ValueError):
+        linear_lr(-1, 1000, 1e-3, 0.1)
+    with pytest.raises(ValueError):
+        linear_lr(0, 0, 1e-3, 0.1)

@@ -6,6 +6,10 @@ num_workers: 2
 ppo_epochs: 4
 minibatch_size: 256
 lr: 0.0001
+# Linear decay to a tenth over the run (as CleanRL's continuous PPO anneals): at a constant 1e-4 the
+# iterates kept swinging late in training (a selection round at 377k frames drove 80 m per episode,
+# one at 393k 327 m) with KL ~0.02 and a fifth of the samples clipped per update.
+lr_final_fraction: 0.1
 gamma: 0.99
 lmbda: 0.95
 clip_epsilon: 0.2
@@ -24,9 +28,10 @@ checkpoint_every_iterations: 5
 eval_episodes: 3
 # Keep the best policy, not the last: PPO's driving oscillates from one iteration to the next (the
 # first 400k-frame run ended on an iterate that completed 2 of 10 evaluation routes where it had
-# driven 400+ m per episode a few iterations before). Every 8 iterations (16k frames) the policy drives
-# 5 selection episodes (fixed seeds, disjoint from the final evaluation's and generate_dataset's; about
-# 10 s a round) and the best mean reward is kept.
-select_every_iterations: 8
-select_episodes: 5
+# driven 400+ m per episode a few iterations before). Every 12 iterations (24.6k frames) the policy
+# drives 8 selection episodes (fixed seeds, disjoint from the final evaluation's and generate_dataset's;
+# about 16 s a round) and the round with the most completed routes, then the best mean reward, is kept.
+# 5 episodes a round were too few: seed 1 kept a 4-of-5 round that completed 5 of 10 in evaluation.
+select_every_iterations: 12
+select_episodes: 8
 seed: 0

@@ -39,6 +39,7 @@ from edgedrive import tracking
 from edgedrive.bench import _cpu_seconds, cpu_share, ppo_config, prepare_vae, timed_train
 from edgedrive.compose import compose_params
 from edgedrive.config import Config, ConfigError, from_dict
+from edgedrive.rl_math import linear_lr
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +126,10 @@ def run_sb3(cfg: Config) -> dict[str, float]:
             n_steps=p.frames_per_batch // p.num_workers,
             batch_size=p.minibatch_size,
             n_epochs=p.ppo_epochs,
-            learning_rate=p.lr,
+            # ours: linear_lr over the frames; SB3 passes the fraction of the run left
+            learning_rate=lambda remaining: linear_lr(
+                round((1.0 - remaining) * p.total_frames), p.total_frames, p.lr, p.lr_final_fraction
+            ),
             gamma=p.gamma,
             gae_lambda=p.lmbda,
             clip_range=p.clip_epsilon,

@@ -149,7 +149,9 @@ class PpoConfig:
     minibatch_size: int
     """Minibatch size within an epoch."""
     lr: float
-    """Adam learning rate."""
+    """Adam learning rate at the start."""
+    lr_final_fraction: float
+    """The learning rate falls linearly over total_frames to lr x this (1 keeps it constant)."""
     gamma: float
     """Discount."""
     lmbda: float
@@ -184,7 +186,8 @@ class PpoConfig:
     """Evaluation episodes (from the route's start, σ = sigma_min) after training."""
     select_every_iterations: int
     """Every this many iterations the policy drives ``select_episodes`` selection episodes (fixed seeds of
-    their own, σ = sigma_min) and the best by mean reward is the one kept; 0 keeps the last policy."""
+    their own, σ = sigma_min) and the best (most routes completed, then mean reward) is the one kept; 0
+    keeps the last policy."""
     select_episodes: int
     """Episodes per selection round."""
     seed: int
@@ -454,6 +457,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
     if cfg.ppo.select_every_iterations < 0:
         raise ConfigError(f"ppo.select_every_iterations must be >= 0 (0: keep the last policy), got {cfg.ppo.select_every_iterations}")
+    if not 0 <= cfg.ppo.lr_final_fraction <= 1:
+        raise ConfigError(f"ppo.lr_final_fraction must lie in [0, 1], got {cfg.ppo.lr_final_fraction}")
     if cfg.vae.class_weight_power < 0:
         raise ConfigError(f"vae.class_weight_power must be >= 0, got {cfg.vae.class_weight_power}")
     if cfg.vae.kl_weight < 0:

@@ -40,7 +40,7 @@ from edgedrive import atomic, tracking
 from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks
 from edgedrive.config import Config, EnvConfig, PpoConfig
 from edgedrive.model_files import load_checkpoint
-from edgedrive.rl_math import sigma_schedule
+from edgedrive.rl_math import linear_lr, sigma_schedule
 from edgedrive.sim.env import DriveEnv
 from edgedrive.state_env import make_state_env
 from edgedrive.vae import MeanEncoder, load_vae
@@ -255,6 +255,9 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                 for data in collector:
                     t_collected = time.perf_counter()
                     frames = data.numel()
+                    lr = linear_lr(state["frames"], p.total_frames, p.lr, p.lr_final_fraction)
+                    for group in optim.param_groups:
+                        group["lr"] = lr
                     with torch.no_grad():
                         advantage(data)
                     flat = data.reshape(-1)
@@ -286,6 +289,7 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                         "frames": state["frames"],
                         "episodes": state["episodes"],
                         "sigma": sigma_used,
+                        "lr": lr,
                         **stats,
                         "policy_loss": sums.get("loss_objective", 0.0) / n_updates,
                         "value_loss": sums.get("loss_critic", 0.0) / n_updates,
@@ -316,8 +320,9 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
     selected = best_round(state["selection"])
     if best_actor is not None and selected is not None:
         agent.actor_mean.load_state_dict(best_actor)
-        log.info("kept the policy of iteration %d (%d frames): selection mean reward %.2f, distance %.1f m",
-                 selected["iteration"], selected["frames"], selected["reward"], selected["distance_m"])
+        log.info("kept the policy of iteration %d (%d frames): selection %d/%d completed, mean reward %.2f, distance %.1f m",
+                 selected["iteration"], selected["frames"], selected["completed"], p.select_episodes,
+                 selected["reward"], selected["distance_m"])
     return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path, "selected": selected}
 
 
@@ -333,11 +338,18 @@ def selection_score(episodes: list[dict]) -> float:
     return float(np.mean([e["reward"] for e in episodes]))
 
 
+def round_rank(r: dict) -> tuple[int, float]:
+    """How selection rounds compare: routes completed first, then the mean reward. Reward alone favours
+    slow drivers (a slower run earns more steps before the finish: a 420 m failure outscored the
+    completed routes in one evaluation) while the target is finishing the route."""
+    return int(r["completed"]), float(r["reward"])
+
+
 def best_round(rounds: list[dict]) -> dict | None:
-    """The round with the highest score; the earliest among equals (fewer frames for the same driving)."""
+    """The best round by ``round_rank``; the earliest among equals (fewer frames for the same driving)."""
     best = None
     for r in rounds:
-        if best is None or r["reward"] > best["reward"]:
+        if best is None or round_rank(r) > round_rank(best):
             best = r
     return best
 
@@ -362,7 +374,7 @@ def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dic
     state["selection"].append(row)
     mlflow.log_metrics({f"select/{k}": float(v) for k, v in row.items() if k not in ("iteration", "frames")},
                        step=state["iteration"])
-    if previous is None or best_actor is None or row["reward"] > previous["reward"]:
+    if previous is None or best_actor is None or round_rank(row) > round_rank(previous):
         return {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
     return best_actor
 
@@ -393,6 +405,7 @@ MLFLOW_NAMES = {
     "episodes": "charts/episodes",
     "episodes_ended": "charts/episodes_ended",
     "sigma": "charts/sigma",
+    "lr": "charts/learning_rate",
     "frames": "charts/frames",
     "frames_per_s": "charts/SPS",
     "collect_frames_per_s": "charts/collect_SPS",

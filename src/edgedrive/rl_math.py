@@ -13,6 +13,15 @@ def sigma_schedule(episodes: int, start: float, decay: float, every_episodes: in
     return max(start - decay * (episodes // every_episodes), floor)
 
 
+def linear_lr(frames: int, total_frames: int, lr: float, final_fraction: float) -> float:
+    """The learning rate after ``frames`` of ``total_frames``: falls linearly from ``lr`` to
+    ``lr * final_fraction`` at the end (and stays there); ``final_fraction`` 1 keeps it constant."""
+    if frames < 0 or total_frames <= 0:
+        raise ValueError(f"need frames >= 0 and total_frames > 0, got {frames}, {total_frames}")
+    progress = min(frames / total_frames, 1.0)
+    return lr * (1.0 - (1.0 - final_fraction) * progress)
+
+
 def gae_reference(
     rewards: np.ndarray,
     values: np.ndarray,
