@@ -76,7 +76,7 @@ def test_pip_config_paths_finds_local_indexes_and_wheel_folders(tmp_path):
         "[global]\nfind-links = /opt/wheels\nextra-index-url = file:///opt/pypi/simple https://pypi.org/simple\n"
         "constraint = /etc/xdg/pip/constraints.txt\ntimeout = 60\n"
     )
-    assert containers._pip_config_paths([conf]) == [
+    assert containers._pip_config_paths(containers.read_pip_configs([conf])) == [
         Path("/opt/wheels"), Path("/opt/pypi/simple"), Path("/etc/xdg/pip/constraints.txt")
     ]
 
@@ -95,11 +95,14 @@ def test_build_pip_conf_merges_the_host_config_and_our_environment(tmp_path):
 
     conf = tmp_path / "pip.conf"
     conf.write_text("[global]\ncert = /etc/ssl/certs/ca.crt\nextra-index-url = file:///opt/pypi/simple\n")
-    text = containers.build_pip_conf([conf], {"PIP_FIND_LINKS": "/opt/wheels", "PIP_DEFAULT_TIMEOUT": "180",
-                                               "HOME": "/root", "PIP_EMPTY": ""})
-    merged = configparser.ConfigParser()
+    later = tmp_path / "later.conf"  # a later file wins, and a %-escape is kept as written (pip reads raw)
+    later.write_text("[global]\ncert = /etc/ssl/certs/proxy.crt\nindex-url = https://u:p%40ss@mirror.example/simple\n")
+    env = {"PIP_FIND_LINKS": "/opt/wheels", "PIP_DEFAULT_TIMEOUT": "180", "HOME": "/root", "PIP_EMPTY": ""}
+    text = containers.build_pip_conf(containers.read_pip_configs([conf, later]), env)
+    merged = configparser.RawConfigParser()
     merged.read_string(text)
-    assert dict(merged["global"]) == {"cert": "/etc/ssl/certs/ca.crt", "extra-index-url": "file:///opt/pypi/simple",
+    assert dict(merged["global"]) == {"cert": "/etc/ssl/certs/proxy.crt", "extra-index-url": "file:///opt/pypi/simple",
+                                      "index-url": "https://u:p%40ss@mirror.example/simple",
                                       "find-links": "/opt/wheels", "default-timeout": "180"}
 
 

@@ -136,34 +136,37 @@ def _stream(what: str, cmd: list[str]) -> float:
 
 
 # ---- what a build may read from the host ---------------------------------------------------------
-def _pip_config_paths(files: Sequence[Path]) -> list[Path]:
-    """Local paths pip's config files point at (find-links, file:// indexes, constraints, cert)."""
-    paths = []
+def read_pip_configs(files: Sequence[Path]) -> configparser.RawConfigParser:
+    """The host's pip config files merged in pip's order (a later file's value wins); an unreadable
+    file is skipped. Raw, as pip reads them: a URL's %-escapes are not interpolation."""
+    merged = configparser.RawConfigParser()
     for path in files:
-        parser = configparser.ConfigParser()
-        try:
-            parser.read(path)
-        except configparser.Error:
-            continue
-        for section in parser.sections():
-            for value in parser[section].values():
-                for word in value.split():
-                    word = word.removeprefix("file://")
-                    if word.startswith("/"):
-                        paths.append(Path(word))
-    return paths
-
-
-def build_pip_conf(configs: Sequence[Path], env: Mapping[str, str]) -> str:
-    """One pip.conf for the build: the host's config files merged, plus what our environment sets
-    (PIP_FIND_LINKS, PIP_EXTRA_INDEX_URL, ...), which a build does not inherit. The host's local
-    wheels matter: torch's CPU build is one, and PyPI's torch of the same version is a CUDA build."""
-    merged = configparser.ConfigParser()
-    for path in configs:
         try:
             merged.read(path)
         except configparser.Error:
             continue
+    return merged
+
+
+def _pip_config_paths(config: configparser.RawConfigParser) -> list[Path]:
+    """Local paths a pip config points at (find-links, file:// indexes, constraints, cert)."""
+    paths = []
+    for section in config.sections():
+        for value in config[section].values():
+            for word in value.split():
+                word = word.removeprefix("file://")
+                if word.startswith("/"):
+                    paths.append(Path(word))
+    return paths
+
+
+def build_pip_conf(config: configparser.RawConfigParser, env: Mapping[str, str]) -> str:
+    """One pip.conf for the build: the host's merged config (:func:`read_pip_configs`) plus what our
+    environment sets (PIP_FIND_LINKS, PIP_EXTRA_INDEX_URL, ...), which a build does not inherit. The
+    host's local wheels matter: torch's CPU build is one, and PyPI's torch of the same version is a
+    CUDA build."""
+    merged = configparser.RawConfigParser()
+    merged.read_dict(config)
     if not merged.has_section("global"):
         merged.add_section("global")
     for key, value in env.items():
@@ -179,7 +182,8 @@ def build_mounts(work: Path | None = None) -> list[str]:
     indexes, wheel folders, the constraints file, and the CA bundle (it may hold a proxy's CA). With
     ``work``, the merged config (:func:`build_pip_conf`) is written there and mounted as /etc/pip.conf."""
     configs = [p for p in (Path("/etc/pip.conf"), Path("/etc/xdg/pip/pip.conf")) if p.is_file()]
-    wanted = [*_pip_config_paths(configs)] + ([] if work else configs)
+    config = read_pip_configs(configs)
+    wanted = [*_pip_config_paths(config)] + ([] if work else configs)
     if Path("/etc/xdg/pip").is_dir():
         wanted.append(Path("/etc/xdg/pip"))
     for var in ("PIP_FIND_LINKS", "PIP_CONSTRAINT"):
@@ -195,7 +199,7 @@ def build_mounts(work: Path | None = None) -> list[str]:
             out += ["--volume", f"{path}:{path}:ro"]
     if work is not None:
         conf = Path(work) / "pip.conf"
-        conf.write_text(build_pip_conf(configs, os.environ))
+        conf.write_text(build_pip_conf(config, os.environ))
         out += ["--volume", f"{conf}:/etc/pip.conf:ro"]
     return out
 
