@@ -103,6 +103,7 @@ quantize:
   seed: 0
   float_output_layer:
   - actor
+  bias_correction: true
 edge:
   runtime: rootfs
   host: 127.0.0.1

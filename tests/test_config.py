@@ -84,6 +84,7 @@ def test_smoke_differs_only_in_size():
         ("ppo.lr", -1.0, "ppo.lr"),
         ("ppo.lr", "fast", "ppo.lr"),
         ("ppo.lr_final_fraction", 1.5, "ppo.lr_final_fraction"),
+        ("quantize.float_output_layer", [], "quantize.bias_correction"),  # nothing float to correct
         ("vae.val_fraction", 1.5, "vae.val_fraction"),
         ("env.min_speed_kmh", 40.0, "env.min_speed_kmh"),
         ("ppo.frames_per_batch", 100, "ppo.frames_per_batch"),

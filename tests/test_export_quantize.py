@@ -260,6 +260,68 @@ def test_int8_actor_keeps_its_output_layer_float(staged):
     assert metrics["int8_float_nodes"] == {"encoder.onnx": [], "actor.onnx": [gemms[-1].name]}
 
 
+def _gemm_tanh(path: Path, weight: np.ndarray, bias: np.ndarray) -> None:
+    """x (N, k) → tanh(x Wᵀ + b): the actor's output layer in miniature."""
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Gemm", ["x", "W", "b"], ["z"], name="/out/Gemm", transB=1),
+         helper.make_node("Tanh", ["z"], ["mean"], name="/Tanh")],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, weight.shape[1]])],
+        [helper.make_tensor_value_info("mean", TensorProto.FLOAT, [None, weight.shape[0]])],
+        [onnx.numpy_helper.from_array(weight, "W"), onnx.numpy_helper.from_array(bias, "b")],
+    )
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+
+
+def test_output_bias_correction_known_answer(tmp_path):
+    """The 'int8' pipeline's inputs are the fp32 ones shifted by a constant (a biased encoder) and its
+    layer's bias is off by 0.1: the correction is exactly the mean output difference, and after it
+    the mean error over the calibration inputs is zero."""
+    from edgedrive.quantize import correct_output_bias, layer_outputs
+
+    rng = np.random.default_rng(0)
+    weight = rng.normal(size=(2, 3)).astype(np.float32)
+    bias = np.array([0.2, -0.1], np.float32)
+    _gemm_tanh(tmp_path / "fp32.onnx", weight, bias)
+    _gemm_tanh(tmp_path / "int8.onnx", weight, bias + np.float32(0.1))
+    x32 = rng.normal(size=(300, 3)).astype(np.float32)
+    xq = x32 + np.float32(0.05)
+    expected = 0.1 + weight @ np.full(3, 0.05)
+    delta = correct_output_bias(tmp_path / "int8.onnx", tmp_path / "fp32.onnx", "/out/Gemm", {"x": xq}, {"x": x32})
+    np.testing.assert_allclose(delta, expected, atol=1e-5)
+    corrected = onnx.numpy_helper.to_array(onnx.load(str(tmp_path / "int8.onnx")).graph.initializer[1])
+    np.testing.assert_allclose(corrected, bias + 0.1 - expected, atol=1e-6)
+    error = layer_outputs(tmp_path / "int8.onnx", "/out/Gemm", {"x": xq}) - layer_outputs(tmp_path / "fp32.onnx", "/out/Gemm", {"x": x32})
+    np.testing.assert_allclose(error.mean(axis=0), 0.0, atol=1e-5)
+    with pytest.raises(StageError, match="no node"):
+        layer_outputs(tmp_path / "fp32.onnx", "/missing", {"x": x32})
+
+
+def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
+    """quantize.bias_correction: the int8 pipeline's action means carry no mean offset from the fp32
+    ones on the calibration frames (in the pre-tanh output), and the correction is reported."""
+    from edgedrive.export import run_bundle
+    from edgedrive.quantize import calibration_sample, layer_outputs
+
+    cfg: Config = staged["cfg"]
+    assert cfg.quantize.bias_correction
+    metrics = json.loads((Path(cfg.paths.metrics) / "quantize.json").read_text())
+    correction = metrics["int8_output_bias_correction"]["actor.onnx"]
+    assert len(correction) == 2 and all(np.isfinite(correction))
+    frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
+    frames, nav = calibration_sample(frames, nav, cfg.quantize.calibration_frames, cfg.quantize.seed)
+    root = onnx_root(staged)
+    layer = metrics["int8_float_nodes"]["actor.onnx"][0]
+    outputs = {}
+    for precision in ("fp32", "int8"):
+        latent, _ = run_bundle(root / precision, frames, nav)
+        outputs[precision] = layer_outputs(root / precision / "actor.onnx", layer, {"latent": latent, "nav": nav})
+    error = (outputs["int8"] - outputs["fp32"]).mean(axis=0)
+    np.testing.assert_allclose(error, 0.0, atol=1e-4)
+
+
 @pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])
 def test_fp16_stores_half_floats_and_keeps_the_io(staged, name):
     model = onnx.load(str(onnx_root(staged) / "fp16" / name))

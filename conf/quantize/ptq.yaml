@@ -9,3 +9,8 @@ per_channel: true
 calibrate_method: Percentile
 seed: 0
 float_output_layer: [actor]
+# Empirical bias correction of that float layer (quantize.correct_output_bias), on the calibration frames.
+# On the second default model (2026-12-13, 3,231 evaluation frames, host): INT8 action-mean RMSE 0.00548
+# with a mean offset of +0.003 on both throttle and steer; corrected, 0.00461 and offsets under 0.0007.
+# Keeping the encoder's mu head float as well gave 0.00447: not worth a float layer on the Pi.
+bias_correction: true

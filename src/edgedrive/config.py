@@ -232,6 +232,9 @@ class QuantizeConfig:
     """Seed of the calibration frame choice."""
     float_output_layer: list[str]
     """Models (encoder, actor) whose last Gemm/MatMul layer stays float in the INT8 graph."""
+    bias_correction: bool
+    """Empirical bias correction of the actor's float output layer on the calibration frames (needs
+    actor in float_output_layer)."""
 
 
 @dataclass
@@ -453,6 +456,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"vae.channels must be 4 positive widths, got {cfg.vae.channels}")
     if not set(cfg.quantize.float_output_layer) <= {"encoder", "actor"}:
         raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {cfg.quantize.float_output_layer}")
+    if cfg.quantize.bias_correction and "actor" not in cfg.quantize.float_output_layer:
+        raise ConfigError("quantize.bias_correction corrects the actor's float output layer: add actor to quantize.float_output_layer")
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
     if cfg.ppo.select_every_iterations < 0:

@@ -119,6 +119,55 @@ def quantize_int8(
     return excluded
 
 
+def layer_outputs(model_path: Path, layer: str, inputs: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+    """The output of node ``layer`` of the model at ``model_path`` on ``inputs`` (batched along axis 0)."""
+    import onnxruntime as ort
+
+    model = onnx.load(str(model_path))
+    node = next((n for n in model.graph.node if n.name == layer), None)
+    if node is None:
+        raise StageError(f"{model_path} has no node {layer!r}")
+    model.graph.output.append(onnx.helper.make_tensor_value_info(node.output[0], onnx.TensorProto.FLOAT, None))
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    n = len(next(iter(inputs.values())))
+    return np.concatenate([
+        session.run([node.output[0]], {k: v[start : start + batch] for k, v in inputs.items()})[0]
+        for start in range(0, n, batch)
+    ])
+
+
+def correct_output_bias(
+    int8_actor: Path, fp32_actor: Path, layer: str, int8_inputs: dict[str, np.ndarray], fp32_inputs: dict[str, np.ndarray]
+) -> np.ndarray:
+    """Empirical bias correction (Nagel et al., "Data-Free Quantization", 2019) of the float output layer
+    ``layer`` of the int8 actor: the mean of its output on the calibration frames through the int8
+    pipeline minus the same through the fp32 pipeline is subtracted from the layer's bias, so that the
+    quantization error of everything before it averages out to zero instead of steering the car to one
+    side. ``int8_inputs`` are the int8 encoder's latents (+ nav), ``fp32_inputs`` the fp32 encoder's.
+    Writes ``int8_actor`` in place; returns the correction subtracted."""
+    from onnx import numpy_helper
+
+    delta = (layer_outputs(int8_actor, layer, int8_inputs) - layer_outputs(fp32_actor, layer, fp32_inputs)).mean(axis=0)
+    model = onnx.load(str(int8_actor))
+    node = next(n for n in model.graph.node if n.name == layer)
+    if node.op_type != "Gemm" or len(node.input) < 3:
+        raise StageError(f"bias correction needs a Gemm with a bias as {layer!r}, got {node.op_type}")
+    for init in model.graph.initializer:
+        if init.name == node.input[2]:
+            bias = numpy_helper.to_array(init)
+            if bias.dtype != np.float32 or bias.shape != delta.shape:
+                raise StageError(f"{layer!r}'s bias is {bias.dtype}{bias.shape}, not a float layer's {delta.shape}")
+            init.CopyFrom(numpy_helper.from_array((bias - delta).astype(np.float32), init.name))
+            break
+    else:
+        raise StageError(f"{layer!r}'s bias {node.input[2]!r} is not an initializer")
+    onnx.save(model, str(int8_actor))
+    onnx.checker.check_model(str(int8_actor))
+    return delta
+
+
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
     """Root mean squared difference over all elements."""
     return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
@@ -172,6 +221,17 @@ def quantize_stage(cfg: Config) -> None:
                     fp32 / name, tmp["int8"] / name, calibration[name], q.per_channel, q.calibrate_method,
                     float_output_layer=name.removesuffix(".onnx") in q.float_output_layer,
                 )
+            corrections: dict[str, list[float]] = {}
+            if q.bias_correction:
+                actor = bundle.ACTOR_FILE
+                latent_q = run_bundle(tmp["int8"], frames, nav)[0]
+                delta = correct_output_bias(
+                    tmp["int8"] / actor, fp32 / actor, kept_float[actor][0],
+                    {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: nav},
+                    {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
+                )
+                corrections[actor] = [float(d) for d in delta]
+                log.info("int8 actor: output bias corrected by %s (calibration frames)", np.round(-delta, 5))
             manifests = {"fp32": manifest}
             sanity: dict[str, dict[str, float]] = {}
             for precision, directory in tmp.items():
@@ -195,6 +255,7 @@ def quantize_stage(cfg: Config) -> None:
             "calibrate_method": q.calibrate_method,
             "per_channel": q.per_channel,
             "int8_float_nodes": kept_float,
+            "int8_output_bias_correction": corrections,
             "activation_type": ACTIVATION_TYPE.name,
             "weight_type": WEIGHT_TYPE.name,
         }
