@@ -119,18 +119,22 @@ def quantize_int8(
     return excluded
 
 
-def layer_outputs(model_path: Path, layer: str, inputs: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
-    """The output of node ``layer`` of the model at ``model_path`` on ``inputs`` (batched along axis 0)."""
-    import onnxruntime as ort
-
-    model = onnx.load(str(model_path))
+def _node(model: onnx.ModelProto, layer: str, where: Path) -> onnx.NodeProto:
     node = next((n for n in model.graph.node if n.name == layer), None)
     if node is None:
-        raise StageError(f"{model_path} has no node {layer!r}")
+        raise StageError(f"{where} has no node {layer!r}")
+    return node
+
+
+def layer_outputs(model_path: Path, layer: str, inputs: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+    """The output of node ``layer`` of the model at ``model_path`` on ``inputs`` (batched along axis 0)."""
+    model = onnx.load(str(model_path))
+    node = _node(model, layer, model_path)
     model.graph.output.append(onnx.helper.make_tensor_value_info(node.output[0], onnx.TensorProto.FLOAT, None))
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    with tempfile.TemporaryDirectory(prefix="edgedrive-layer-") as work:
+        probe = Path(work) / model_path.name
+        onnx.save(model, str(probe))
+        session = ort_session(probe)
     n = len(next(iter(inputs.values())))
     return np.concatenate([
         session.run([node.output[0]], {k: v[start : start + batch] for k, v in inputs.items()})[0]
@@ -149,20 +153,18 @@ def correct_output_bias(
     Writes ``int8_actor`` in place; returns the correction subtracted."""
     from onnx import numpy_helper
 
-    delta = (layer_outputs(int8_actor, layer, int8_inputs) - layer_outputs(fp32_actor, layer, fp32_inputs)).mean(axis=0)
     model = onnx.load(str(int8_actor))
-    node = next(n for n in model.graph.node if n.name == layer)
+    node = _node(model, layer, int8_actor)
     if node.op_type != "Gemm" or len(node.input) < 3:
         raise StageError(f"bias correction needs a Gemm with a bias as {layer!r}, got {node.op_type}")
-    for init in model.graph.initializer:
-        if init.name == node.input[2]:
-            bias = numpy_helper.to_array(init)
-            if bias.dtype != np.float32 or bias.shape != delta.shape:
-                raise StageError(f"{layer!r}'s bias is {bias.dtype}{bias.shape}, not a float layer's {delta.shape}")
-            init.CopyFrom(numpy_helper.from_array((bias - delta).astype(np.float32), init.name))
-            break
-    else:
+    init = next((i for i in model.graph.initializer if i.name == node.input[2]), None)
+    if init is None:
         raise StageError(f"{layer!r}'s bias {node.input[2]!r} is not an initializer")
+    bias = numpy_helper.to_array(init)
+    delta = (layer_outputs(int8_actor, layer, int8_inputs) - layer_outputs(fp32_actor, layer, fp32_inputs)).mean(axis=0)
+    if bias.dtype != np.float32 or bias.shape != delta.shape:
+        raise StageError(f"{layer!r}'s bias is {bias.dtype}{bias.shape}, not a float layer's {delta.shape}")
+    init.CopyFrom(numpy_helper.from_array((bias - delta).astype(np.float32), init.name))
     onnx.save(model, str(int8_actor))
     onnx.checker.check_model(str(int8_actor))
     return delta
