@@ -524,3 +524,41 @@ def test_raw_gym_wrapper_env_specs(cfg: Config) -> None:
         assert td["nav"].shape[1:] == (5,)
     finally:
         env.close()
+
+
+def _braking_behind_a_stopped_car(cls) -> list[float]:
+    """A car at 5 m/s, 8 m behind a stopped one on a straight road, 10 s at the simulation's 15 Hz."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    road = Road(network=RoadNetwork.straight_road_network(1), np_random=np.random.default_rng(0))
+    car = cls.make_on_lane(road, ("0", "1", 0), longitudinal=0.0, speed=5.0)
+    car.target_speed = 5.0
+    lead = IDMVehicle.make_on_lane(road, ("0", "1", 0), longitudinal=8.0, speed=0.0)
+    lead.target_speed = 0.0
+    road.vehicles += [car, lead]
+    speeds = []
+    for _ in range(150):
+        road.act()
+        road.step(1 / 15)
+        speeds.append(car.speed)
+    return speeds
+
+
+def test_traffic_stops_instead_of_reversing(cfg: Config) -> None:
+    """Upstream IDM cars reverse after hard braking (Vehicle.MIN_SPEED is -40 m/s); ours stop, and the
+    track places only ours."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from edgedrive.sim.track import TrafficVehicle
+
+    assert min(_braking_behind_a_stopped_car(IDMVehicle)) < -0.5  # the upstream behaviour this guards against
+    speeds = _braking_behind_a_stopped_car(TrafficVehicle)
+    assert min(speeds) == 0.0 and speeds[0] < 5.0  # it braked, down to a standstill, never below
+    env = DriveEnv(cfg.env, training=False)
+    try:
+        env.reset(seed=3)
+        others = [v for v in env.sim.road.vehicles if v is not env.sim.vehicle]
+        assert len(others) == cfg.env.other_vehicles and all(type(v) is TrafficVehicle for v in others)
+    finally:
+        env.close()

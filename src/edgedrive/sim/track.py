@@ -42,6 +42,20 @@ def highway_config(cfg: EnvConfig) -> dict:
     }
 
 
+class TrafficVehicle(IDMVehicle):
+    """highway-env's IDM car that stops instead of reversing. Upstream ``Vehicle.MIN_SPEED`` is −40 m/s,
+    and IDM's braking term stays negative at standstill when the gap is short, so a car that brakes
+    hard keeps going backwards: in one evaluation a traffic car braked to 2 km/h, reversed at −21 km/h
+    and ran into the ego car. Traffic on a one-way racetrack does not reverse."""
+
+    MIN_SPEED = 0.0
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0.0:  # clip_actions acts only once the speed is already below MIN_SPEED
+            self.speed = 0.0
+
+
 class RacetrackSim(ConnectedLaneRacetrackEnv):
     """The racetrack road and its vehicles; ``DriveEnv`` owns observation, reward and terminations."""
 
@@ -93,7 +107,7 @@ class RacetrackSim(ConnectedLaneRacetrackEnv):
                     "lower env.other_vehicles or env.spawn_clearance_m"
                 )
             speed = rng.uniform(cfg.traffic_min_speed_kmh, cfg.traffic_max_speed_kmh) / KMH_PER_MS
-            vehicle = IDMVehicle.make_on_lane(self.road, index, longitudinal=s_other, speed=speed)
+            vehicle = TrafficVehicle.make_on_lane(self.road, index, longitudinal=s_other, speed=speed)
             vehicle.target_speed = speed
             self.road.vehicles.append(vehicle)
 
