@@ -62,6 +62,8 @@ stages:
           cache: false
       - ${paths.plots}/train_ppo/selection.csv:
           cache: false
+      - ${paths.plots}/train_ppo/finals.csv:
+          cache: false
 
   export:
     cmd: python pipeline/export.py

@@ -86,7 +86,9 @@ ppo:
   checkpoint_every_iterations: 5
   eval_episodes: 3
   select_every_iterations: 12
-  select_episodes: 8
+  select_episodes: 6
+  select_finalists: 3
+  select_final_episodes: 16
   seed: 0
 export:
   opset: 17

@@ -41,6 +41,8 @@ stages:
             cache: false
         - ${paths.seeds}/${item}/plots/train_ppo/selection.csv:
             cache: false
+        - ${paths.seeds}/${item}/plots/train_ppo/finals.csv:
+            cache: false
         - ${paths.seeds}/${item}/reports/ppo_learning_curves.png:
             cache: false
 

@@ -77,9 +77,16 @@ def test_repro_writes_every_declared_output(smoke_repo):
     with (smoke_repo / "plots/train_ppo/selection.csv").open() as fh:
         rounds = list(csv.DictReader(fh))
     assert [int(r["iteration"]) for r in rounds] == list(range(1, ppo["iterations"] + 1))
-    best = max(rounds, key=lambda r: float(r["reward"]))
-    assert ppo["selection_rounds"] == len(rounds) and ppo["selected_iteration"] == int(best["iteration"])
-    assert ppo["selected_reward"] == pytest.approx(float(best["reward"]), rel=1e-5)
+    assert ppo["selection_rounds"] == len(rounds)
+    # smoke's finals: its 2 rounds both drive 1 finals episode, and the better on it is the one kept
+    with (smoke_repo / "plots/train_ppo/finals.csv").open() as fh:
+        finals = list(csv.DictReader(fh))
+    assert [int(r["iteration"]) for r in finals] == [1, 2] and ppo["finalists"] == 2 and ppo["final_episodes"] == 1
+    winner = max(finals, key=lambda r: (int(r["completed"]), float(r["reward"]), -int(r["iteration"])))
+    assert ppo["selected_iteration"] == int(winner["iteration"])
+    assert ppo["selected_final_reward"] == pytest.approx(float(winner["reward"]), rel=1e-5)
+    kept = next(r for r in rounds if r["iteration"] == winner["iteration"])
+    assert ppo["selected_reward"] == pytest.approx(float(kept["reward"]), rel=1e-5)
 
 
 def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
@@ -98,7 +105,8 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     assert [m.step for m in vae_epochs] == [1, 2] or [m.step for m in vae_epochs] == [0, 1]
     ppo_run = by_stage["train_ppo"].info.run_id
     iterations = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())["iterations"]
-    for key in ("charts/sigma", "charts/learning_rate", "charts/SPS", "losses/policy_loss", "losses/value_loss", "losses/approx_kl", "losses/clipfrac", "losses/entropy"):
+    for key in ("charts/sigma", "charts/learning_rate", "charts/SPS", "losses/policy_loss", "losses/value_loss",
+                "losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/actor_grad_norm", "losses/critic_grad_norm"):
         assert len(client.get_metric_history(ppo_run, key)) == iterations, key
     artifacts = {a.path for a in client.list_artifacts(ppo_run)}
     assert {"iterations.csv", "ppo_learning_curves.png", "train_ppo.json"} <= artifacts

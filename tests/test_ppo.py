@@ -57,3 +57,29 @@ def test_load_policy_refuses_missing_and_foreign_files(tmp_path):
     torch.save({"format": "something-else"}, foreign)
     with pytest.raises(StageError, match="expected .edgedrive.policy"):
         load_policy(foreign)
+
+
+def test_finals_keep_the_finalist_that_drove_best_and_its_weights(smoke_cfg, tmp_path, monkeypatch):
+    """Real training (2 iterations, a selection round after each), then finals between both rounds'
+    policies: the policy left in the agent is the winner's, so it drives its finals episode again to
+    the same reward (evaluation is seeded), and the finals rank by completed routes, then reward."""
+    import mlflow
+
+    from edgedrive.ppo import FINALS_SEED_OFFSET, evaluate, round_rank, train
+    from edgedrive.vae import MeanEncoder, load_vae
+
+    monkeypatch.chdir(tmp_path)  # the resumable checkpoint's relative path lands here
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    p = dataclasses.replace(smoke_cfg.ppo, select_finalists=2, select_final_episodes=1)
+    cfg = dataclasses.replace(smoke_cfg, ppo=p)
+    with mlflow.start_run():
+        result = train(cfg)
+    state, selected = result["state"], result["selected"]
+    assert [r["iteration"] for r in state["selection"]] == [1, 2]
+    finals = state["finals"]
+    assert [f["iteration"] for f in finals] == [1, 2]
+    winner = max(finals, key=lambda f: (round_rank(f), -f["iteration"]))
+    assert selected["iteration"] == winner["iteration"] and selected["final_reward"] == winner["reward"]
+    encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
+    again = evaluate(cfg, result["agent"], encoder, 1, p.sigma_min, seed=p.seed + FINALS_SEED_OFFSET)
+    assert again[0]["reward"] == pytest.approx(winner["reward"], abs=1e-9)

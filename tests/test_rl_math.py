@@ -107,6 +107,28 @@ def test_selection_score_and_best_round_known_answers():
     assert best_round([]) is None
 
 
+def test_top_rounds_known_answers():
+    from edgedrive.ppo import top_rounds
+
+    rounds = [{"iteration": 12, "completed": 3, "reward": 5.0}, {"iteration": 24, "completed": 5, "reward": 1.0},
+              {"iteration": 36, "completed": 3, "reward": 9.0}, {"iteration": 48, "completed": 3, "reward": 5.0},
+              {"iteration": 60, "completed": 5, "reward": 2.0}]
+    assert [r["iteration"] for r in top_rounds(rounds, 3)] == [60, 24, 36]
+    assert [r["iteration"] for r in top_rounds(rounds, 4)] == [60, 24, 36, 12]  # the earlier of equals first
+    assert len(top_rounds(rounds, 10)) == 5 and top_rounds([], 3) == []
+
+
+def test_grad_norm_known_answer():
+    import torch
+
+    from edgedrive.ppo import grad_norm
+
+    a, b, c = torch.zeros(2, requires_grad=True), torch.zeros(1, requires_grad=True), torch.zeros(3, requires_grad=True)
+    a.grad, b.grad = torch.tensor([3.0, 0.0]), torch.tensor([4.0])
+    assert grad_norm([a, b, c]) == pytest.approx(5.0)  # c has no gradient yet
+    assert grad_norm([c]) == 0.0
+
+
 def test_linear_lr_known_answers():
     from edgedrive.rl_math import linear_lr
 

@@ -27,6 +27,8 @@ ppo:
   eval_episodes: 1
   select_every_iterations: 1
   select_episodes: 1
+  select_finalists: 2
+  select_final_episodes: 1
 export:
   parity_frames: 16
 dataset:

@@ -29,9 +29,15 @@ eval_episodes: 3
 # Keep the best policy, not the last: PPO's driving oscillates from one iteration to the next (the
 # first 400k-frame run ended on an iterate that completed 2 of 10 evaluation routes where it had
 # driven 400+ m per episode a few iterations before). Every 12 iterations (24.6k frames) the policy
-# drives 8 selection episodes (fixed seeds, disjoint from the final evaluation's and generate_dataset's;
-# about 16 s a round) and the round with the most completed routes, then the best mean reward, is kept.
-# 5 episodes a round were too few: seed 1 kept a 4-of-5 round that completed 5 of 10 in evaluation.
+# drives 6 selection episodes (fixed seeds, disjoint from the final evaluation's and generate_dataset's;
+# about 12 s a round), ranked by completed routes, then mean reward. A round screens; the finals decide:
+# the 3 best rounds' policies drive the same 16 fresh episodes and the best of them on those is kept.
+# Why finals: kept on its round alone (8 episodes), the best of 17 rounds is biased upward (the three
+# seeds' kept rounds completed 7/8 each, then 8, 8 and 6 of 10 in evaluation), and
+# neighbouring rounds swing from 1 to 7 of 8. At about 2 s an episode the finals cost about 1.6 min
+# and the 2 fewer episodes a round save about 1.1 min.
 select_every_iterations: 12
-select_episodes: 8
+select_episodes: 6
+select_finalists: 3
+select_final_episodes: 16
 seed: 0

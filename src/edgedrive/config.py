@@ -190,6 +190,12 @@ class PpoConfig:
     keeps the last policy."""
     select_episodes: int
     """Episodes per selection round."""
+    select_finalists: int
+    """After training, the this many best selection rounds (by the rule above) drive the finals."""
+    select_final_episodes: int
+    """Episodes of the finals (the same seeds for every finalist, disjoint from the rounds', the final
+    evaluation's and generate_dataset's); the best finalist by the same rule is the policy kept. 0: no
+    finals, the best round is kept."""
     seed: int
     """Seed of the networks and the environments."""
 
@@ -402,6 +408,8 @@ def _positive(cfg: Config) -> dict[str, float]:
         "ppo.latent_clip": cfg.ppo.latent_clip,
         "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
         "ppo.select_episodes": cfg.ppo.select_episodes,
+        "ppo.select_finalists": cfg.ppo.select_finalists,
+        "ppo.select_final_episodes": cfg.ppo.select_final_episodes,
         "export.opset": cfg.export.opset,
         "export.parity_frames": cfg.export.parity_frames,
         "export.parity_atol": cfg.export.parity_atol,
@@ -460,6 +468,10 @@ def validate(cfg: Config) -> Config:
         raise ConfigError("quantize.bias_correction corrects the actor's float output layer: add actor to quantize.float_output_layer")
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
+    if cfg.ppo.select_finalists < 1:
+        raise ConfigError(f"ppo.select_finalists must be >= 1, got {cfg.ppo.select_finalists}")
+    if cfg.ppo.select_final_episodes < 0:
+        raise ConfigError(f"ppo.select_final_episodes must be >= 0 (0: no finals), got {cfg.ppo.select_final_episodes}")
     if cfg.ppo.select_every_iterations < 0:
         raise ConfigError(f"ppo.select_every_iterations must be >= 0 (0: keep the last policy), got {cfg.ppo.select_every_iterations}")
     if not 0 <= cfg.ppo.lr_final_fraction <= 1:

@@ -224,7 +224,7 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
     ckpt_path = Path(cfg.paths.ppo_checkpoint) / "last.pt"
     fp = fingerprint(cfg, cfg.paths.vae)
     state = {"iteration": 0, "frames": 0, "episodes": 0, "history": [], "selection": []}
-    best_actor: dict | None = None
+    candidates: dict[int, dict] = {}  # iteration → actor weights of the best select_finalists rounds
     if ckpt_path.is_file():
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if ckpt.get("format") == CHECKPOINT_FORMAT and ckpt.get("fingerprint") == fp:
@@ -233,7 +233,7 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
             optim.load_state_dict(ckpt["optim"])
             torch.set_rng_state(ckpt["torch_rng"])
             state = ckpt["state"]
-            best_actor = ckpt.get("best_actor")
+            candidates = ckpt.get("candidates") or {}
             log.info("resumed from checkpoint %s at iteration %d (%d frames)", ckpt_path, state["iteration"], state["frames"])
         else:
             log.info("ignoring checkpoint %s: it belongs to another config or VAE", ckpt_path)
@@ -269,6 +269,9 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                             loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
                             optim.zero_grad()
                             loss.backward()
+                            # measured apart before the shared clip: a large value loss shrinks the actor's step
+                            sums["actor_grad_norm"] = sums.get("actor_grad_norm", 0.0) + grad_norm(agent.actor_mean.parameters())
+                            sums["critic_grad_norm"] = sums.get("critic_grad_norm", 0.0) + grad_norm(agent.critic.parameters())
                             torch.nn.utils.clip_grad_norm_(loss_module.parameters(), p.max_grad_norm)
                             optim.step()
                             for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction"):
@@ -297,6 +300,8 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                         "entropy": sums.get("entropy", 0.0) / n_updates,
                         "approx_kl": sums.get("kl_approx", 0.0) / n_updates,
                         "clip_fraction": sums.get("clip_fraction", 0.0) / n_updates,
+                        "actor_grad_norm": sums["actor_grad_norm"] / n_updates,
+                        "critic_grad_norm": sums["critic_grad_norm"] / n_updates,
                         "collect_frames_per_s": frames / max(t_collected - t_last, 1e-9),
                         "frames_per_s": frames / max(now - t_last, 1e-9),
                     }
@@ -310,20 +315,29 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                             row.get("episode_reward", math.nan), row.get("episode_distance", math.nan), row["frames_per_s"],
                         )
                     if selector is not None and state["iteration"] % p.select_every_iterations == 0:
-                        best_actor = _selection_round(cfg, agent, selector, state, best_actor)
+                        candidates = _selection_round(cfg, agent, selector, state, candidates)
                     if state["iteration"] % p.checkpoint_every_iterations == 0:
-                        _save_checkpoint(ckpt_path, agent, optim, state, fp, best_actor)
+                        _save_checkpoint(ckpt_path, agent, optim, state, fp, candidates)
         finally:
             collector.shutdown()
-    if selector is not None and (not state["selection"] or state["selection"][-1]["iteration"] != state["iteration"]):
-        best_actor = _selection_round(cfg, agent, selector, state, best_actor)  # the last policy competes too
-    selected = best_round(state["selection"])
-    if best_actor is not None and selected is not None:
-        agent.actor_mean.load_state_dict(best_actor)
-        log.info("kept the policy of iteration %d (%d frames): selection %d/%d completed, mean reward %.2f, distance %.1f m",
+    selected = None
+    if selector is not None:
+        if not state["selection"] or state["selection"][-1]["iteration"] != state["iteration"]:
+            candidates = _selection_round(cfg, agent, selector, state, candidates)  # the last policy competes too
+        selected = _finals(cfg, agent, selector, state, candidates)
+        agent.actor_mean.load_state_dict(candidates[selected["iteration"]])
+        log.info("kept the policy of iteration %d (%d frames): selection %d/%d completed, mean reward %.2f, distance %.1f m%s",
                  selected["iteration"], selected["frames"], selected["completed"], p.select_episodes,
-                 selected["reward"], selected["distance_m"])
+                 selected["reward"], selected["distance_m"],
+                 f"; finals {selected['final_completed']}/{p.select_final_episodes} completed, mean reward "
+                 f"{selected['final_reward']:.2f}" if "final_completed" in selected else "")
     return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path, "selected": selected}
+
+
+def grad_norm(parameters) -> float:
+    """The L2 norm of the gradients of ``parameters`` (those without a gradient count as zero)."""
+    grads = [q.grad.detach().reshape(-1) for q in parameters if q.grad is not None]
+    return float(torch.linalg.vector_norm(torch.cat(grads))) if grads else 0.0
 
 
 SELECTION_SEED_OFFSET = 2 * 10**6
@@ -354,15 +368,18 @@ def best_round(rounds: list[dict]) -> dict | None:
     return best
 
 
-@torch.no_grad()
-def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, best_actor: dict | None) -> dict | None:
-    """Drive the selection episodes with the current policy; record the round in ``state["selection"]``
-    and return the best policy's weights so far (a copy of the current ones when it is the best)."""
-    import mlflow
+def top_rounds(rounds: list[dict], k: int) -> list[dict]:
+    """The ``k`` best rounds by ``round_rank``, best first; the earlier of equals ranks higher."""
+    order = sorted(range(len(rounds)), key=lambda i: (round_rank(rounds[i]), -i), reverse=True)
+    return [rounds[i] for i in order[:k]]
 
-    p = cfg.ppo
-    episodes = evaluate(cfg, agent, encoder, p.select_episodes, p.sigma_min, seed=p.seed + SELECTION_SEED_OFFSET)
-    row = {
+
+FINALS_SEED_OFFSET = 3 * 10**6
+"""Finals episodes use seeds ppo.seed + this + k, the same for every finalist (a paired comparison)."""
+
+
+def _round_row(state: dict, episodes: list[dict]) -> dict:
+    return {
         "iteration": state["iteration"],
         "frames": state["frames"],
         "reward": selection_score(episodes),
@@ -370,16 +387,60 @@ def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dic
         "completed": int(sum(e["completed"] for e in episodes)),
         "mean_abs_offset_m": float(np.mean([e["mean_abs_offset_m"] for e in episodes])),
     }
-    previous = best_round(state["selection"])
+
+
+@torch.no_grad()
+def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, candidates: dict[int, dict]) -> dict[int, dict]:
+    """Drive the selection episodes with the current policy, record the round in ``state["selection"]``
+    and return the actor weights of the ``select_finalists`` best rounds so far (by iteration)."""
+    import mlflow
+
+    p = cfg.ppo
+    episodes = evaluate(cfg, agent, encoder, p.select_episodes, p.sigma_min, seed=p.seed + SELECTION_SEED_OFFSET)
+    row = _round_row(state, episodes)
     state["selection"].append(row)
     mlflow.log_metrics({f"select/{k}": float(v) for k, v in row.items() if k not in ("iteration", "frames")},
                        step=state["iteration"])
-    if previous is None or best_actor is None or round_rank(row) > round_rank(previous):
-        return {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
-    return best_actor
+    keep = {r["iteration"] for r in top_rounds(state["selection"], p.select_finalists)}
+    kept = {it: w for it, w in candidates.items() if it in keep}
+    if row["iteration"] in keep:
+        kept[row["iteration"]] = {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
+    return kept
 
 
-def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str, best_actor: dict | None = None) -> None:
+@torch.no_grad()
+def _finals(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, candidates: dict[int, dict]) -> dict:
+    """The selection round whose policy is kept. With finals, each of the best ``select_finalists`` rounds'
+    policies drives the same ``select_final_episodes`` episodes and the best by ``round_rank`` on them
+    wins (the earliest among equals); the rounds' rows gain ``final_*`` fields and ``state["finals"]``
+    lists them. A round's screening score is noisy and, for the best of many rounds, biased upward: the
+    finals are fresh episodes. Leaves the current weights in ``agent.actor_mean`` as they were."""
+    import mlflow
+
+    p = cfg.ppo
+    finalists = top_rounds(state["selection"], p.select_finalists)
+    if p.select_final_episodes == 0:
+        return finalists[0]
+    current = {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
+    finals = []
+    for r in sorted(finalists, key=lambda r: r["iteration"]):
+        agent.actor_mean.load_state_dict(candidates[r["iteration"]])
+        episodes = evaluate(cfg, agent, encoder, p.select_final_episodes, p.sigma_min, seed=p.seed + FINALS_SEED_OFFSET)
+        final = _round_row({"iteration": r["iteration"], "frames": r["frames"]}, episodes)
+        finals.append(final)
+        log.info("finals: iteration %d completed %d/%d, mean reward %.2f, distance %.1f m",
+                 final["iteration"], final["completed"], p.select_final_episodes, final["reward"], final["distance_m"])
+        mlflow.log_metrics({f"finals/{k}": float(v) for k, v in final.items() if k not in ("iteration", "frames")},
+                           step=r["iteration"])
+    agent.actor_mean.load_state_dict(current)
+    state["finals"] = finals
+    winner = best_round(finals)
+    chosen = next(r for r in state["selection"] if r["iteration"] == winner["iteration"])
+    return {**chosen, "final_completed": winner["completed"], "final_reward": winner["reward"],
+            "final_distance_m": winner["distance_m"], "final_mean_abs_offset_m": winner["mean_abs_offset_m"]}
+
+
+def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str, candidates: dict[int, dict] | None = None) -> None:
     with atomic.target(path) as tmp:
         torch.save(
             {
@@ -390,7 +451,7 @@ def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str, best
                 "optim": optim.state_dict(),
                 "torch_rng": torch.get_rng_state(),
                 "state": state,
-                "best_actor": best_actor,
+                "candidates": candidates or {},
             },
             tmp,
         )
@@ -415,6 +476,8 @@ MLFLOW_NAMES = {
     "entropy": "losses/entropy",
     "approx_kl": "losses/approx_kl",
     "clip_fraction": "losses/clipfrac",
+    "actor_grad_norm": "losses/actor_grad_norm",
+    "critic_grad_norm": "losses/critic_grad_norm",
 }
 
 
@@ -546,15 +609,27 @@ def train_and_record(cfg: Config) -> dict:
                 "selected_distance_m": selected["distance_m"],
             }
         )
+        if "final_completed" in selected:
+            metrics.update(
+                {
+                    "finalists": len(state["finals"]),
+                    "final_episodes": cfg.ppo.select_final_episodes,
+                    "selected_final_completed": selected["final_completed"],
+                    "selected_final_reward": selected["final_reward"],
+                    "selected_final_distance_m": selected["final_distance_m"],
+                    "selected_final_mean_abs_offset_m": selected["final_mean_abs_offset_m"],
+                }
+            )
     plots = Path(cfg.paths.plots) / "train_ppo"
     curves = Path(cfg.paths.reports) / "ppo_learning_curves.png"
     atomic.write_text(plots / "iterations.csv", history_csv(history))
     atomic.write_text(plots / "selection.csv", selection_csv(state["selection"]))
+    atomic.write_text(plots / "finals.csv", selection_csv(state.get("finals", [])))
     plot_history(history, curves)
     save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
     atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
     mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
-    for artifact in (plots / "iterations.csv", plots / "selection.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
+    for artifact in (plots / "iterations.csv", plots / "selection.csv", plots / "finals.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
         mlflow.log_artifact(str(artifact))
     result["checkpoint"].unlink(missing_ok=True)  # finished: the next run starts afresh
     log.info("train_ppo done: %s", metrics)
