@@ -112,6 +112,17 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     assert {"iterations.csv", "ppo_learning_curves.png", "train_ppo.json"} <= artifacts
 
 
+def test_replay_reproduces_every_recorded_episode(smoke_repo):
+    """``python -m edgedrive.replay`` drives generate_dataset's episodes again and finds the records."""
+    proc = _run([sys.executable, "-m", "edgedrive.replay", "--last", "3"], cwd=smoke_repo, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    episodes = json.loads((smoke_repo / "metrics/generate_dataset.json").read_text())["episodes"]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("episode ")]
+    assert len(lines) == len(episodes) and all("reproduces the record" in line for line in lines)
+    for line, rec in zip(lines, episodes):
+        assert line.startswith(f"episode {rec['episode']}: {rec['outcome']} at {rec['distance_m']:.1f} m")
+
+
 def test_second_repro_is_up_to_date(smoke_repo):
     proc = _dvc("repro", cwd=smoke_repo)
     assert proc.returncode == 0
