@@ -77,12 +77,18 @@ ppo:
   - 300
   - 100
   latent_clip: 5.0
+  nav_center:
+  - 6.25
+  - 0.0
+  - 0.0
+  - 0.0
+  - 0.0
   nav_scale:
-  - 10.0
-  - 1.0
-  - 1.0
-  - 3.0
-  - 0.5
+  - 0.7
+  - 0.22
+  - 0.34
+  - 0.41
+  - 0.094
   checkpoint_every_iterations: 5
   eval_episodes: 3
   select_every_iterations: 12

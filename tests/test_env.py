@@ -455,7 +455,7 @@ def torchrl_env(cfg: Config, tmp_path: Path):
     torch.manual_seed(0)
     vae_path = tmp_path / "vae.pt"
     save_vae(vae_path, VAE())
-    env = make_torchrl_env(cfg.env, str(vae_path), cfg.ppo.latent_clip, list(cfg.ppo.nav_scale), seed=0)
+    env = make_torchrl_env(cfg.env, str(vae_path), cfg.ppo, seed=0)
     yield env
     env.close()
     torch.set_num_threads(threads)
@@ -486,7 +486,7 @@ def test_torchrl_env_state_and_no_pixels(cfg: Config, torchrl_env) -> None:
 
 
 def test_state_observation_is_clipped_latent_and_scaled_nav(cfg: Config, tmp_path: Path) -> None:
-    """The wrapper both trainers use: state = clip(VAE mean of the frame) ++ nav / nav_scale."""
+    """The wrapper both trainers use: state = clip(VAE mean of the frame) ++ (nav - nav_center) / nav_scale."""
     import torch
 
     from edgedrive.state_env import make_state_env
@@ -495,7 +495,8 @@ def test_state_observation_is_clipped_latent_and_scaled_nav(cfg: Config, tmp_pat
     threads = torch.get_num_threads()
     torch.manual_seed(0)
     save_vae(tmp_path / "vae.pt", VAE())
-    env = make_state_env(cfg.env, str(tmp_path / "vae.pt"), 0.05, list(cfg.ppo.nav_scale))
+    ppo = replace(cfg.ppo, latent_clip=0.05)
+    env = make_state_env(cfg.env, str(tmp_path / "vae.pt"), ppo)
     try:
         assert env.observation_space.shape == (100,)
         obs, _ = env.reset(seed=0)
@@ -506,7 +507,9 @@ def test_state_observation_is_clipped_latent_and_scaled_nav(cfg: Config, tmp_pat
             latent = MeanEncoder(load_vae(tmp_path / "vae.pt").encoder)(torch.from_numpy(raw["pixels"])[None])[0]
         np.testing.assert_allclose(state[:95], latent.clamp(-0.05, 0.05).numpy(), atol=1e-6)
         assert np.abs(state[:95]).max() <= 0.05
-        np.testing.assert_allclose(state[95:], raw["nav"] / np.asarray(cfg.ppo.nav_scale, np.float32), rtol=1e-6)
+        center, scale = np.asarray(ppo.nav_center, np.float32), np.asarray(ppo.nav_scale, np.float32)
+        assert center[0] > 0  # the speed is centred
+        np.testing.assert_allclose(state[95:], (raw["nav"] - center) / scale, rtol=1e-5, atol=1e-6)
     finally:
         env.close()
         torch.set_num_threads(threads)

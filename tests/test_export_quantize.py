@@ -221,7 +221,7 @@ def test_edge_actor_equals_the_trained_actor_on_the_state() -> None:
     from edgedrive.export import EdgeActor
 
     torch.manual_seed(0)
-    actor, builder = ActorMean(100, [32, 16]).eval(), StateBuilder(1.5, [10.0, 1.0, 1.0, 3.0, 0.5])
+    actor, builder = ActorMean(100, [32, 16]).eval(), StateBuilder(1.5, [0.7, 0.2, 0.3, 0.4, 0.1], [6.0, 0.0, 0.1, 0.0, 0.0])
     latent, nav = torch.randn(64, 95) * 3, torch.randn(64, 5)
     with torch.no_grad():
         torch.testing.assert_close(EdgeActor(builder, actor)(latent, nav), actor(builder(latent, nav)), atol=1e-6, rtol=0)
@@ -235,13 +235,21 @@ def test_int8_actor_quantizes_latent_and_nav_apart(staged):
     producer = {out: node for node in int8.graph.node for out in node.output}
     scales = {init.name: onnx.numpy_helper.to_array(init) for init in int8.graph.initializer}
     by_input = {}  # graph input → the scale its (clipped / scaled) value is quantized with
+    inputs = {i.name for i in int8.graph.input}
+
+    def source(name: str) -> str | None:  # follow first inputs back: Clip(latent), Div(Sub(nav, centre), scale)
+        while name not in inputs:
+            if name not in producer or not producer[name].input:
+                return None
+            name = producer[name].input[0]
+        return name
+
     for node in int8.graph.node:
         if node.op_type == "QuantizeLinear" and node.input[0] in producer:
-            source = producer[node.input[0]].input[0]  # Clip(latent) / Div(nav)
-            if source in ("latent", "nav"):
-                by_input[source] = float(scales[node.input[1]])
-    assert set(by_input) == {"latent", "nav"}
-    assert by_input["nav"] < by_input["latent"]  # the nav features get the finer scale
+            src = source(producer[node.input[0]].input[0])
+            if src in ("latent", "nav"):
+                by_input[src] = float(scales[node.input[1]])
+    assert set(by_input) == {"latent", "nav"}  # a scale each
 
 
 def test_int8_actor_keeps_its_output_layer_float(staged):

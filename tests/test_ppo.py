@@ -70,6 +70,7 @@ def test_finals_keep_the_finalist_that_drove_best_and_its_weights(smoke_cfg, tmp
 
     monkeypatch.chdir(tmp_path)  # the resumable checkpoint's relative path lands here
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    mlflow.set_experiment("finals")  # not an experiment id another test left active in this process
     p = dataclasses.replace(smoke_cfg.ppo, select_finalists=2, select_final_episodes=1)
     cfg = dataclasses.replace(smoke_cfg, ppo=p)
     with mlflow.start_run():

@@ -23,7 +23,14 @@ sigma_min: 0.2
 actor_hidden: [500, 300, 100]
 critic_hidden: [500, 300, 100]
 latent_clip: 5.0
-nav_scale: [10.0, 1.0, 1.0, 3.0, 0.5]
+# Nav features standardised: (nav - center) / scale with the spread the fp32 agent's 10 evaluation
+# episodes showed (commit e4420d4's model: speed 6.25 ± 0.69 m/s, throttle ± 0.22, steer ± 0.34, lane
+# offset ± 0.41 m, heading ± 0.094 rad). The earlier divisors (10 m/s, 1, 1, 3 m, 0.5 rad) left the
+# speed with a spread of 0.07 beside latents of order 1, and that policy barely reacted to it: its mean
+# throttle on the evaluation frames fell only from +0.08 at 13 km/h to -0.06 at 28 km/h, under a third
+# of the σ 0.2 noise, so the speed random-walked and every failure of that run was a drop below 15 km/h.
+nav_center: [6.25, 0.0, 0.0, 0.0, 0.0]
+nav_scale: [0.7, 0.22, 0.34, 0.41, 0.094]
 checkpoint_every_iterations: 5
 eval_episodes: 3
 # Keep the best policy, not the last: PPO's driving oscillates from one iteration to the next (the

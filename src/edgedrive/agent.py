@@ -12,16 +12,26 @@ NAV_DIM = 5
 
 
 class StateBuilder(nn.Module):
-    """State = clip(latent, ±latent_clip) ++ nav / nav_scale. The thesis clipped the latent because large
-    values made the actor emit NaN; the nav features are scaled to order 1 (observation normalisation)."""
+    """State = clip(latent, ±latent_clip) ++ (nav − nav_center) / nav_scale. The thesis clipped the latent
+    because large values made the actor emit NaN; the nav features are standardised (observation
+    normalisation) so that each one varies about as much as a latent component."""
 
-    def __init__(self, latent_clip: float, nav_scale: list[float]) -> None:
+    def __init__(self, latent_clip: float, nav_scale: list[float], nav_center: list[float] | None = None) -> None:
         super().__init__()
         self.latent_clip = float(latent_clip)
         self.register_buffer("nav_scale", torch.tensor(nav_scale, dtype=torch.float32))
+        center = [0.0] * len(nav_scale) if nav_center is None else nav_center
+        self.register_buffer("nav_center", torch.tensor(center, dtype=torch.float32))
+
+    @classmethod
+    def from_config(cls, p: PpoConfig) -> "StateBuilder":
+        return cls(p.latent_clip, list(p.nav_scale), list(p.nav_center))
+
+    def normalise(self, nav: torch.Tensor) -> torch.Tensor:
+        return (nav - self.nav_center) / self.nav_scale
 
     def forward(self, latent: torch.Tensor, nav: torch.Tensor) -> torch.Tensor:
-        return torch.cat([latent.clamp(-self.latent_clip, self.latent_clip), nav / self.nav_scale], dim=-1)
+        return torch.cat([latent.clamp(-self.latent_clip, self.latent_clip), self.normalise(nav)], dim=-1)
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:

@@ -83,7 +83,7 @@ def _sb3_env(cfg: Config, seed: int):
     from edgedrive.state_env import make_state_env
 
     p = cfg.ppo
-    env = Monitor(make_state_env(cfg.env, cfg.paths.vae, p.latent_clip, list(p.nav_scale), training=True))
+    env = Monitor(make_state_env(cfg.env, cfg.paths.vae, p, training=True))
     env.reset(seed=seed)
     return env
 

@@ -178,8 +178,10 @@ class PpoConfig:
     """Critic MLP widths (Tanh)."""
     latent_clip: float
     """The VAE latent is clipped to ±this before it reaches the MLPs (the thesis saw NaN otherwise)."""
+    nav_center: list[float]
+    """Subtracted from speed (m/s), throttle, steer, lane offset (m), heading error (rad) before scaling."""
     nav_scale: list[float]
-    """Divisors normalising speed (m/s), throttle, steer, lane offset (m), heading error (rad)."""
+    """Divisors of the centred speed (m/s), throttle, steer, lane offset (m), heading error (rad)."""
     checkpoint_every_iterations: int
     """Iterations between resumable checkpoints."""
     eval_episodes: int
@@ -531,6 +533,8 @@ def validate(cfg: Config) -> Config:
         )
     if len(p.nav_scale) != 5 or any(s <= 0 for s in p.nav_scale):
         raise ConfigError(f"ppo.nav_scale must be 5 positive numbers, got {p.nav_scale}")
+    if len(p.nav_center) != 5 or not all(math.isfinite(c) for c in p.nav_center):
+        raise ConfigError(f"ppo.nav_center must be 5 finite numbers, got {p.nav_center}")
     if not p.actor_hidden or not p.critic_hidden or min(p.actor_hidden + p.critic_hidden) <= 0:
         raise ConfigError("ppo.actor_hidden and ppo.critic_hidden must be non-empty lists of positive widths")
     return cfg

@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 class EdgeActor(nn.Module):
     """(latent, nav) → action mean: the state building and the actor MLP in one graph.
 
-    The first layer is computed as W_latent · clip(latent) + W_nav · (nav / scale) + b instead of on the
+    The first layer is computed as W_latent · clip(latent) + W_nav · normalise(nav) + b instead of on the
     concatenated state: the same numbers in fp32, but an INT8 quantizer then gives the latent and the nav
     features a scale each. On the concatenation one scale spans the latent's ±5 range and quantizes the
     small nav features (lane offset / 3 m, heading / 0.5 rad) to a few steps: on the evaluation dataset
@@ -55,7 +55,7 @@ class EdgeActor(nn.Module):
         b, net = self.builder, self.actor.net
         first, d = net[0], self.latent_dim
         clipped = latent.clamp(-b.latent_clip, b.latent_clip)
-        h = F.linear(clipped, first.weight[:, :d]) + F.linear(nav / b.nav_scale, first.weight[:, d:], first.bias)
+        h = F.linear(clipped, first.weight[:, :d]) + F.linear(b.normalise(nav), first.weight[:, d:], first.bias)
         for layer in list(net)[1:]:
             h = layer(h)
         return torch.tanh(h)  # ActorMean's output squashing
@@ -66,7 +66,9 @@ def edge_actor(policy: dict[str, Any]) -> EdgeActor:
     try:
         actor = ActorMean(state_dim(int(policy["latent_dim"])), [int(w) for w in policy["actor_hidden"]])
         actor.load_state_dict(policy["actor"])
-        builder = StateBuilder(float(policy["latent_clip"]), [float(s) for s in policy["nav_scale"]])
+        center = policy.get("nav_center")  # policy files before the nav centring: none, i.e. zeros
+        builder = StateBuilder(float(policy["latent_clip"]), [float(s) for s in policy["nav_scale"]],
+                               None if center is None else [float(c) for c in center])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise StageError(f"policy file does not hold a valid actor: {exc}") from None
     return EdgeActor(builder, actor).eval()

@@ -53,11 +53,11 @@ CHECKPOINT_FORMAT = "edgedrive.ppo-checkpoint/1"
 
 
 # ---- environment -------------------------------------------------------------------------------
-def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_scale: list[float], seed: int):
+def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, ppo: PpoConfig, seed: int):
     """The training env as TorchRL sees it: ``GymWrapper`` over :class:`edgedrive.state_env.StateObservation`
     (frames encoded inside the worker process, so the learner sees only the 100-d state). A top-level
     function so collector workers can rebuild it."""
-    base = GymWrapper(make_state_env(env_cfg, vae_path, latent_clip, nav_scale, training=True))
+    base = GymWrapper(make_state_env(env_cfg, vae_path, ppo, training=True))
     # DriveEnv reports these as np.float64; declare them so (the reader's default spec is float32).
     base.set_info_dict_reader(
         default_info_dict_reader(list(INFO_KEYS), spec=[Unbounded((), dtype=torch.float64) for _ in INFO_KEYS])
@@ -166,6 +166,7 @@ def save_policy(path: Path, agent: Agent, cfg: Config, latent_dim: int, extra: d
                 "critic_hidden": list(cfg.ppo.critic_hidden),
                 "latent_clip": cfg.ppo.latent_clip,
                 "nav_scale": list(cfg.ppo.nav_scale),
+                "nav_center": list(cfg.ppo.nav_center),
                 "eval_sigma": cfg.ppo.sigma_min,
                 **extra,
             },
@@ -183,7 +184,7 @@ def make_collector(cfg: Config, policy, frames: int):
     p = cfg.ppo
     factories = [
         functools.partial(
-            make_torchrl_env, cfg.env, cfg.paths.vae, p.latent_clip, list(p.nav_scale), p.seed + 1000 * (i + 1)
+            make_torchrl_env, cfg.env, cfg.paths.vae, p, p.seed + 1000 * (i + 1)
         )
         for i in range(p.num_workers)
     ]
@@ -490,7 +491,7 @@ def _mlflow_names(row: dict) -> dict[str, float]:
 def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sigma: float, seed: int) -> list[dict]:
     """Episodes in evaluation mode (always from the route's start) with exploration noise ``sigma``."""
     env = DriveEnv(cfg.env, training=False)
-    builder = StateBuilder(cfg.ppo.latent_clip, list(cfg.ppo.nav_scale))
+    builder = StateBuilder.from_config(cfg.ppo)
     rng = np.random.default_rng(seed)
     results = []
     for ep in range(episodes):

@@ -15,7 +15,7 @@ import torch
 from gymnasium import spaces
 
 from edgedrive.agent import StateBuilder, state_dim
-from edgedrive.config import EnvConfig
+from edgedrive.config import EnvConfig, PpoConfig
 from edgedrive.sim.env import DriveEnv
 from edgedrive.vae import MeanEncoder, load_vae
 
@@ -35,13 +35,11 @@ class StateObservation(gym.ObservationWrapper):
         return self.builder(latent, nav)[0].numpy()
 
 
-def make_state_env(
-    env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_scale: list[float], training: bool = True
-) -> StateObservation:
+def make_state_env(env_cfg: EnvConfig, vae_path: str, ppo: PpoConfig, training: bool = True) -> StateObservation:
     """The wrapped env on one torch thread (one core per worker process). Top-level, so worker
     processes of either trainer can rebuild it from a picklable partial."""
     torch.set_num_threads(1)
     vae = load_vae(vae_path)
     return StateObservation(
-        DriveEnv(env_cfg, training=training), MeanEncoder(vae.encoder), StateBuilder(latent_clip, nav_scale), vae.latent_dim
+        DriveEnv(env_cfg, training=training), MeanEncoder(vae.encoder), StateBuilder.from_config(ppo), vae.latent_dim
     )
