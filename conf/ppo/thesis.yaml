@@ -29,6 +29,9 @@ latent_clip: 5.0
 # speed with a spread of 0.07 beside latents of order 1, and that policy barely reacted to it: its mean
 # throttle on the evaluation frames fell only from +0.08 at 13 km/h to -0.06 at 28 km/h, under a third
 # of the σ 0.2 noise, so the speed random-walked and every failure of that run was a drop below 15 km/h.
+# First check, seed 0, 98,304 frames each, back to back: with these scales the throttle followed the
+# speed at -0.058 per km/h (+0.41 at 15 km/h) against -0.004 before, and the kept policy completed 16
+# of 16 finals episodes against 13. One seed at a quarter of the frames: run the full default and seeds.
 nav_center: [6.25, 0.0, 0.0, 0.0, 0.0]
 nav_scale: [0.7, 0.22, 0.34, 0.41, 0.094]
 checkpoint_every_iterations: 5
