@@ -53,11 +53,11 @@ CHECKPOINT_FORMAT = "edgedrive.ppo-checkpoint/1"
 
 
 # ---- environment -------------------------------------------------------------------------------
-def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, latent_clip: float, nav_scale: list[float], seed: int):
+def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, ppo: PpoConfig, seed: int):
     """The training env as TorchRL sees it: ``GymWrapper`` over :class:`edgedrive.state_env.StateObservation`
     (frames encoded inside the worker process, so the learner sees only the 100-d state). A top-level
     function so collector workers can rebuild it."""
-    base = GymWrapper(make_state_env(env_cfg, vae_path, latent_clip, nav_scale, training=True))
+    base = GymWrapper(make_state_env(env_cfg, vae_path, ppo, training=True))
     # DriveEnv reports these as np.float64; declare them so (the reader's default spec is float32).
     base.set_info_dict_reader(
         default_info_dict_reader(list(INFO_KEYS), spec=[Unbounded((), dtype=torch.float64) for _ in INFO_KEYS])
@@ -166,6 +166,7 @@ def save_policy(path: Path, agent: Agent, cfg: Config, latent_dim: int, extra: d
                 "critic_hidden": list(cfg.ppo.critic_hidden),
                 "latent_clip": cfg.ppo.latent_clip,
                 "nav_scale": list(cfg.ppo.nav_scale),
+                "nav_center": list(cfg.ppo.nav_center),
                 "eval_sigma": cfg.ppo.sigma_min,
                 **extra,
             },
@@ -183,7 +184,7 @@ def make_collector(cfg: Config, policy, frames: int):
     p = cfg.ppo
     factories = [
         functools.partial(
-            make_torchrl_env, cfg.env, cfg.paths.vae, p.latent_clip, list(p.nav_scale), p.seed + 1000 * (i + 1)
+            make_torchrl_env, cfg.env, cfg.paths.vae, p, p.seed + 1000 * (i + 1)
         )
         for i in range(p.num_workers)
     ]
@@ -361,11 +362,8 @@ def round_rank(r: dict) -> tuple[int, float]:
 
 def best_round(rounds: list[dict]) -> dict | None:
     """The best round by ``round_rank``; the earliest among equals (fewer frames for the same driving)."""
-    best = None
-    for r in rounds:
-        if best is None or round_rank(r) > round_rank(best):
-            best = r
-    return best
+    top = top_rounds(rounds, 1)
+    return top[0] if top else None
 
 
 def top_rounds(rounds: list[dict], k: int) -> list[dict]:
@@ -412,16 +410,16 @@ def _selection_round(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dic
 def _finals(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, candidates: dict[int, dict]) -> dict:
     """The selection round whose policy is kept. With finals, each of the best ``select_finalists`` rounds'
     policies drives the same ``select_final_episodes`` episodes and the best by ``round_rank`` on them
-    wins (the earliest among equals); the rounds' rows gain ``final_*`` fields and ``state["finals"]``
-    lists them. A round's screening score is noisy and, for the best of many rounds, biased upward: the
-    finals are fresh episodes. Leaves the current weights in ``agent.actor_mean`` as they were."""
+    wins (the earliest among equals); the returned row carries the winner's ``final_*`` fields and
+    ``state["finals"]`` lists every finalist's. A round's screening score is noisy and, for the best of
+    many rounds, biased upward: the finals are fresh episodes. ``agent.actor_mean`` is left holding a
+    finalist's weights: the caller loads the chosen round's from ``candidates``."""
     import mlflow
 
     p = cfg.ppo
     finalists = top_rounds(state["selection"], p.select_finalists)
     if p.select_final_episodes == 0:
         return finalists[0]
-    current = {k: v.detach().clone() for k, v in agent.actor_mean.state_dict().items()}
     finals = []
     for r in sorted(finalists, key=lambda r: r["iteration"]):
         agent.actor_mean.load_state_dict(candidates[r["iteration"]])
@@ -432,7 +430,6 @@ def _finals(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, candid
                  final["iteration"], final["completed"], p.select_final_episodes, final["reward"], final["distance_m"])
         mlflow.log_metrics({f"finals/{k}": float(v) for k, v in final.items() if k not in ("iteration", "frames")},
                            step=r["iteration"])
-    agent.actor_mean.load_state_dict(current)
     state["finals"] = finals
     winner = best_round(finals)
     chosen = next(r for r in state["selection"] if r["iteration"] == winner["iteration"])
@@ -490,7 +487,7 @@ def _mlflow_names(row: dict) -> dict[str, float]:
 def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sigma: float, seed: int) -> list[dict]:
     """Episodes in evaluation mode (always from the route's start) with exploration noise ``sigma``."""
     env = DriveEnv(cfg.env, training=False)
-    builder = StateBuilder(cfg.ppo.latent_clip, list(cfg.ppo.nav_scale))
+    builder = StateBuilder.from_config(cfg.ppo)
     rng = np.random.default_rng(seed)
     results = []
     for ep in range(episodes):
