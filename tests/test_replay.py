@@ -48,5 +48,7 @@ def test_vehicle_ahead_is_the_nearest_in_the_corridor(env):
     assert ahead is not None
     assert ahead.gap_m == pytest.approx(25.0 - ego.LENGTH, abs=0.3)  # centre distance minus two half lengths
     assert ahead.speed_kmh == pytest.approx(18.0) and abs(ahead.lateral_m) < 0.3
+    me = env.route.pose(ego.position, ego.heading, ego.lane_index)
+    assert vehicle_ahead(env.route, ego, env.sim.road.vehicles, me) == ahead  # the caller's pose: the same answer
     _place(env, others[0], LOOK_AHEAD_M + 5.0)
     assert vehicle_ahead(env.route, ego, env.sim.road.vehicles) is None

@@ -26,7 +26,7 @@ from edgedrive.config import Config, load
 from edgedrive.dataset import host_policy
 from edgedrive.episodes import drive_episode
 from edgedrive.sim.env import DriveEnv
-from edgedrive.sim.route import Route, wrap_delta
+from edgedrive.sim.route import Pose, Route, wrap_delta
 from edgedrive.sim.track import KMH_PER_MS
 
 CORRIDOR_M = 2.5
@@ -52,9 +52,10 @@ def time_to_collision(gap_m: float, ego_speed_ms: float, other_speed_ms: float) 
     return max(gap_m, 0.0) / closing
 
 
-def vehicle_ahead(route: Route, ego, vehicles) -> Ahead | None:
-    """The nearest vehicle ahead of ``ego`` along the route, inside the ego's corridor."""
-    me = route.pose(ego.position, ego.heading, ego.lane_index)
+def vehicle_ahead(route: Route, ego, vehicles, me: Pose | None = None) -> Ahead | None:
+    """The nearest vehicle ahead of ``ego`` along the route, inside the ego's corridor (``me``: the ego's
+    route pose, when the caller has it already)."""
+    me = me or route.pose(ego.position, ego.heading, ego.lane_index)
     best: Ahead | None = None
     for v in vehicles:
         if v is ego:
@@ -87,7 +88,7 @@ class TrafficProbe:
     def step(self, action):
         ego = self.env.sim.vehicle
         pose = self.env.route.pose(ego.position, ego.heading, ego.lane_index)
-        ahead = vehicle_ahead(self.env.route, ego, self.env.sim.road.vehicles)
+        ahead = vehicle_ahead(self.env.route, ego, self.env.sim.road.vehicles, pose)
         self.rows.append(
             {
                 "distance_m": float(self.env.route_distance),
@@ -129,8 +130,11 @@ def _fmt_ahead(row: dict) -> str:
     a = row["ahead"]
     if a is None:
         return "no vehicle ahead"
-    ttc = "—" if math.isinf(row["ttc_s"]) else f"{row['ttc_s']:.1f} s"
-    return f"ahead {a.gap_m:5.1f} m at {a.speed_kmh:4.1f} km/h (lateral {a.lateral_m:+.1f} m), TTC {ttc}"
+    return f"ahead {a.gap_m:5.1f} m at {a.speed_kmh:4.1f} km/h (lateral {a.lateral_m:+.1f} m), TTC {_fmt_ttc(row['ttc_s'])}"
+
+
+def _fmt_ttc(seconds: float) -> str:
+    return "—" if math.isinf(seconds) else f"{seconds:.1f} s"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -154,9 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         ttcs = [r["ttc_s"] for r in rows]
         gaps = [r["ahead"].gap_m for r in rows if r["ahead"] is not None]
         closest = f"min gap {min(gaps):.1f} m" if gaps else "no vehicle ahead at any step"
-        min_ttc = min(ttcs) if ttcs else math.inf
         print(f"episode {ep}: {summary['outcome']} at {summary['distance_m']:.1f} m after {summary['steps']} steps "
-              f"({check}); {closest}, min TTC {'—' if math.isinf(min_ttc) else f'{min_ttc:.1f} s'}")
+              f"({check}); {closest}, min TTC {_fmt_ttc(min(ttcs, default=math.inf))}")
         if summary["outcome"] != "route_complete":
             for row, mean in list(zip(rows, means))[-args.last:]:
                 print(f"  {row['distance_m']:6.1f} m  {row['speed_kmh']:5.1f} km/h  throttle mean {mean:+.2f} "
