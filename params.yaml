@@ -112,6 +112,7 @@ quantize:
   float_output_layer:
   - actor
   bias_correction: true
+  float_nav_layer: true
 edge:
   runtime: rootfs
   host: 127.0.0.1

@@ -227,15 +227,11 @@ def test_edge_actor_equals_the_trained_actor_on_the_state() -> None:
         torch.testing.assert_close(EdgeActor(builder, actor)(latent, nav), actor(builder(latent, nav)), atol=1e-6, rtol=0)
 
 
-def test_int8_actor_quantizes_latent_and_nav_apart(staged):
-    """No Concat of latent and nav in the actor graph: each input gets its own INT8 scale."""
-    fp32 = onnx.load(str(onnx_root(staged) / "fp32" / "actor.onnx"))
-    assert "Concat" not in {n.op_type for n in fp32.graph.node}
-    int8 = onnx.load(str(onnx_root(staged) / "int8" / "actor.onnx"))
-    producer = {out: node for node in int8.graph.node for out in node.output}
-    scales = {init.name: onnx.numpy_helper.to_array(init) for init in int8.graph.initializer}
-    by_input = {}  # graph input → the scale its (clipped / scaled) value is quantized with
-    inputs = {i.name for i in int8.graph.input}
+def _input_scales(model: onnx.ModelProto) -> dict[str, float]:
+    """Graph input → the INT8 scale its (clipped / standardised) value is quantized with, if it is."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    scales = {init.name: onnx.numpy_helper.to_array(init) for init in model.graph.initializer}
+    inputs = {i.name for i in model.graph.input}
 
     def source(name: str) -> str | None:  # follow first inputs back: Clip(latent), Div(Sub(nav, centre), scale)
         while name not in inputs:
@@ -244,28 +240,73 @@ def test_int8_actor_quantizes_latent_and_nav_apart(staged):
             name = producer[name].input[0]
         return name
 
-    for node in int8.graph.node:
+    by_input = {}
+    for node in model.graph.node:
         if node.op_type == "QuantizeLinear" and node.input[0] in producer:
             src = source(producer[node.input[0]].input[0])
-            if src in ("latent", "nav"):
+            if src in inputs:
                 by_input[src] = float(scales[node.input[1]])
-    assert set(by_input) == {"latent", "nav"}  # a scale each
+    return by_input
 
 
-def test_int8_actor_keeps_its_output_layer_float(staged):
-    """quantize.float_output_layer = [actor]: the last Gemm reads float weights, the others INT8 ones."""
-    from edgedrive.quantize import output_layer
+def test_int8_actor_quantizes_latent_and_nav_apart(staged, tmp_path):
+    """No Concat of latent and nav in the actor graph: with the nav layer quantized too, each input gets
+    its own INT8 scale (the standardised nav features do not share the latent's range)."""
+    from edgedrive.quantize import quantize_int8
+
+    fp32 = onnx_root(staged) / "fp32" / "actor.onnx"
+    assert "Concat" not in {n.op_type for n in onnx.load(str(fp32)).graph.node}
+    rng = np.random.default_rng(0)
+    calibration = {"latent": rng.normal(0.0, 3.0, (64, LATENT)).astype(np.float32),
+                   "nav": rng.normal([6.25, 0, 0, 0, 0], [0.7, 0.22, 0.34, 0.41, 0.094], (64, 5)).astype(np.float32)}
+    quantize_int8(fp32, tmp_path / "actor.onnx", calibration, True, "MinMax", float_output_layer=True)
+    by_input = _input_scales(onnx.load(str(tmp_path / "actor.onnx")))
+    assert set(by_input) == {"latent", "nav"} and by_input["latent"] != by_input["nav"]
+
+
+def test_int8_actor_keeps_its_nav_and_output_layers_float(staged):
+    """quantize.float_output_layer = [actor] and float_nav_layer: the Gemm the nav features reach first and
+    the last Gemm read float weights (and the nav features are not quantized), the others INT8 ones."""
+    from edgedrive.quantize import input_layer, output_layer
 
     cfg: Config = staged["cfg"]
-    assert cfg.quantize.float_output_layer == ["actor"]
+    assert cfg.quantize.float_output_layer == ["actor"] and cfg.quantize.float_nav_layer
     model = onnx.load(str(onnx_root(staged) / "int8" / "actor.onnx"))
     dequantized = {n.output[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
     gemms = [n for n in model.graph.node if n.op_type in ("Gemm", "MatMul")]
-    assert gemms[-1].name == output_layer(model)
-    assert not set(gemms[-1].input[1:2]) & dequantized  # float weights
-    assert all(set(g.input[1:2]) & dequantized for g in gemms[:-1])  # INT8 weights
+    nav_layer = next(g for g in gemms if g.name == input_layer(model, "nav"))
+    assert gemms[-1].name == output_layer(model) and nav_layer is not gemms[-1]
+    floats = {nav_layer.name, gemms[-1].name}
+    assert all(not set(g.input[1:2]) & dequantized for g in gemms if g.name in floats)  # float weights
+    assert all(set(g.input[1:2]) & dequantized for g in gemms if g.name not in floats)  # INT8 weights
+    assert set(_input_scales(model)) == {"latent"}
     metrics = json.loads((Path(cfg.paths.metrics) / "quantize.json").read_text())
-    assert metrics["int8_float_nodes"] == {"encoder.onnx": [], "actor.onnx": [gemms[-1].name]}
+    assert metrics["int8_float_nodes"] == {"encoder.onnx": [], "actor.onnx": [nav_layer.name, gemms[-1].name]}
+
+
+def test_input_layer_follows_elementwise_nodes(tmp_path):
+    """input_layer: x → Sub → Div → Gemm is that Gemm, not the first Gemm of the graph (which y feeds)."""
+    from onnx import TensorProto, helper
+
+    from edgedrive.quantize import input_layer
+
+    w = onnx.numpy_helper.from_array(np.ones((2, 2), np.float32), "W")
+    c = onnx.numpy_helper.from_array(np.ones(2, np.float32), "c")
+    graph = helper.make_graph(
+        [helper.make_node("Gemm", ["y", "W"], ["gy"], name="/y/Gemm"),
+         helper.make_node("Sub", ["x", "c"], ["xs"], name="/Sub"),
+         helper.make_node("Div", ["xs", "c"], ["xd"], name="/Div"),
+         helper.make_node("Gemm", ["xd", "W"], ["gx"], name="/x/Gemm"),
+         helper.make_node("Add", ["gx", "gy"], ["out"], name="/Add")],
+        "g",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, [None, 2]) for n in ("x", "y")],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [None, 2])],
+        [w, c],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert input_layer(model, "x") == "/x/Gemm" and input_layer(model, "y") == "/y/Gemm"
+    with pytest.raises(StageError, match="no input"):
+        input_layer(model, "z")
 
 
 def _gemm_tanh(path: Path, weight: np.ndarray, bias: np.ndarray) -> None:
@@ -311,7 +352,7 @@ def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     """quantize.bias_correction: the int8 pipeline's action means carry no mean offset from the fp32
     ones on the calibration frames (in the pre-tanh output), and the correction is reported."""
     from edgedrive.export import run_bundle
-    from edgedrive.quantize import calibration_sample, layer_outputs
+    from edgedrive.quantize import calibration_sample, layer_outputs, output_layer
 
     cfg: Config = staged["cfg"]
     assert cfg.quantize.bias_correction
@@ -321,7 +362,8 @@ def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
     frames, nav = calibration_sample(frames, nav, cfg.quantize.calibration_frames, cfg.quantize.seed)
     root = onnx_root(staged)
-    layer = metrics["int8_float_nodes"]["actor.onnx"][0]
+    layer = output_layer(onnx.load(str(root / "int8" / "actor.onnx")))  # the corrected one, not the nav layer
+    assert layer == metrics["int8_float_nodes"]["actor.onnx"][-1]
     outputs = {}
     for precision in ("fp32", "int8"):
         latent, _ = run_bundle(root / precision, frames, nav)

@@ -14,3 +14,12 @@ float_output_layer: [actor]
 # with a mean offset of +0.003 on both throttle and steer; corrected, 0.00461 and offsets under 0.0007.
 # Keeping the encoder's mu head float as well gave 0.00447: not worth a float layer on the Pi.
 bias_correction: true
+# The actor's nav layer (the 5 x 500 Gemm on the standardised nav features) in float. Since the nav
+# features are standardised (ppo.nav_scale), the policy answers them finely, and quantizing that Gemm's
+# output (a per-tensor scale added to the latent half's) took the first such model's INT8 RMSE to
+# 0.00551 on its 4,123 evaluation frames on the emulated Pi, over the 0.005 gate. Measured on that
+# model, host, full INT8 pipeline with the bias correction: nav layer float 0.00461 on the evaluation
+# frames, and on 1,971 collect frames outside the calibration sample 0.00405 -> 0.00353 (the choice is
+# not fitted to the evaluation set). The whole first layer float reached 0.00437: the rest is the
+# encoder's (0.0039 alone). 2,500 float multiply-adds a frame, against the encoder's millions.
+float_nav_layer: true

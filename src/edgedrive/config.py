@@ -240,6 +240,9 @@ class QuantizeConfig:
     """Seed of the calibration frame choice."""
     float_output_layer: list[str]
     """Models (encoder, actor) whose last Gemm/MatMul layer stays float in the INT8 graph."""
+    float_nav_layer: bool
+    """The actor's nav layer (the Gemm that takes the 5 standardised nav features) stays float in the
+    INT8 graph: 5 x hidden weights, the inputs the throttle and the steering answer most finely."""
     bias_correction: bool
     """Empirical bias correction of the actor's float output layer on the calibration frames (needs
     actor in float_output_layer)."""

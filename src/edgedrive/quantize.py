@@ -91,17 +91,37 @@ def output_layer(model: onnx.ModelProto) -> str:
     return names[-1]
 
 
+def input_layer(model: onnx.ModelProto, input_name: str) -> str:
+    """The name of the first Gemm / MatMul node (in topological order) that the graph input
+    ``input_name`` reaches, through whatever elementwise nodes lie between (the actor's nav features
+    pass a Sub and a Div, the standardisation, before their Gemm)."""
+    if input_name not in {i.name for i in model.graph.input}:
+        raise StageError(f"the model has no input {input_name!r}")
+    reached = {input_name}
+    for node in model.graph.node:
+        if not reached & set(node.input):
+            continue
+        if node.op_type in ("Gemm", "MatMul"):
+            return node.name
+        reached |= set(node.output)
+    raise StageError(f"input {input_name!r} reaches no Gemm or MatMul layer to keep in float")
+
+
 def quantize_int8(
     src: Path, dst: Path, calibration: dict[str, np.ndarray], per_channel: bool, method: str,
-    float_output_layer: bool = False,
+    float_output_layer: bool = False, float_input_layer: str | None = None,
 ) -> list[str]:
     """Static QDQ int8, calibrated on ``calibration`` (input name → array), after onnxruntime's
     pre-processing (symbolic shape inference + graph optimisation), as its quantizer recommends. With
-    ``float_output_layer`` the last Gemm / MatMul stays float. The names of the nodes kept float."""
+    ``float_output_layer`` the last Gemm / MatMul stays float; with ``float_input_layer`` (a graph
+    input's name) the first one that input reaches. The names of the nodes kept float."""
     with tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
         pre = Path(work) / src.name
         quant_pre_process(str(src), str(pre))
-        excluded = [output_layer(onnx.load(str(pre)))] if float_output_layer else []
+        model = onnx.load(str(pre))
+        excluded = [input_layer(model, float_input_layer)] if float_input_layer else []
+        if float_output_layer:
+            excluded.append(output_layer(model))
         quantize_static(
             str(pre),
             str(dst),
@@ -222,13 +242,14 @@ def quantize_stage(cfg: Config) -> None:
                 kept_float[name] = quantize_int8(
                     fp32 / name, tmp["int8"] / name, calibration[name], q.per_channel, q.calibrate_method,
                     float_output_layer=name.removesuffix(".onnx") in q.float_output_layer,
+                    float_input_layer=bundle.ACTOR_INPUTS[1] if name == bundle.ACTOR_FILE and q.float_nav_layer else None,
                 )
             corrections: dict[str, list[float]] = {}
             if q.bias_correction:
                 actor = bundle.ACTOR_FILE
                 latent_q = run_bundle(tmp["int8"], frames, nav)[0]
                 delta = correct_output_bias(
-                    tmp["int8"] / actor, fp32 / actor, kept_float[actor][0],
+                    tmp["int8"] / actor, fp32 / actor, kept_float[actor][-1],
                     {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: nav},
                     {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
                 )
