@@ -307,3 +307,19 @@ def test_killed_process_leaves_no_mounts_on_the_host(pi):
         proc.kill()
         proc.wait()
     assert str(pi.rootfs) not in Path("/proc/self/mounts").read_text()
+
+
+def test_stamp_round_trip_and_apt_caches_dropped(tmp_path):
+    """write_stamp / read_stamp agree on the recipe; drop_apt_caches removes downloads and lists, not
+    apt's lock files or its directories."""
+    for junk in emulator.APT_CACHES:
+        (tmp_path / junk / "partial").mkdir(parents=True)
+        for name in ("lock", "some_1.0_arm64.deb"):
+            (tmp_path / junk / name).write_text("x")
+    emulator.drop_apt_caches(tmp_path)
+    for junk in emulator.APT_CACHES:
+        assert sorted(p.name for p in (tmp_path / junk).iterdir()) == ["lock", "partial"]
+    assert emulator.read_stamp(tmp_path) is None  # no stamp: half-built
+    emulator.write_stamp(tmp_path, {"recipe_hash": "ab" * 32, "build_s": 1.5})
+    assert emulator.read_stamp(tmp_path, "ab" * 32) == {"recipe_hash": "ab" * 32, "build_s": 1.5}
+    assert emulator.read_stamp(tmp_path, "cd" * 32) is None  # another recipe's

@@ -54,7 +54,9 @@ from edgedrive.emulator import (
     _run_step,
     cache_root,
     debian_mirror,
+    drop_apt_caches,
     read_stamp,
+    write_stamp,
 )
 
 log = logging.getLogger(__name__)
@@ -252,12 +254,8 @@ def amd64_rootfs(cfg: EdgeConfig, cache_dir: Path | None = None) -> Path:
             cmd.append(f"--keyring={keyring}")
         cmd += [cfg.debian_suite, str(tmp)] + ([mirror] if mirror else [])
         _stream(f"debootstrap amd64 {cfg.debian_suite} from {mirror or 'the default mirror'}", cmd)
-        for junk in ("var/cache/apt/archives", "var/lib/apt/lists"):
-            for path in (tmp / junk).glob("*"):
-                if path.is_file() and path.name != "lock":
-                    path.unlink()
-        (tmp / ".complete").write_text(json.dumps(
-            {"recipe_hash": digest, "build_s": round(time.monotonic() - t0, 1), "mirror": mirror}) + "\n")
+        drop_apt_caches(tmp)
+        write_stamp(tmp, {"recipe_hash": digest, "build_s": round(time.monotonic() - t0, 1), "mirror": mirror})
     return root
 
 

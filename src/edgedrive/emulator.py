@@ -164,6 +164,23 @@ def read_stamp(rootfs: Path, recipe: str | None = None) -> dict[str, Any] | None
     return stamp
 
 
+def write_stamp(rootfs: Path, stamp: dict[str, Any]) -> None:
+    """The ``.complete`` stamp that :func:`read_stamp` reads. Write it last: a directory without it is
+    a half-built one and is never used."""
+    (Path(rootfs) / ".complete").write_text(json.dumps(stamp, indent=2, sort_keys=True) + "\n")
+
+
+APT_CACHES = ("var/cache/apt/archives", "var/lib/apt/lists")
+
+
+def drop_apt_caches(rootfs: Path) -> None:
+    """Delete the downloaded packages and package lists under ``rootfs`` (apt's lock files stay)."""
+    for junk in APT_CACHES:
+        for path in (Path(rootfs) / junk).glob("*"):
+            if path.is_file() and path.name != "lock":
+                path.unlink()
+
+
 def _incomplete_dirs(rootfs: Path, recipe: str | None = None) -> list[Path]:
     """The half-built leftovers of ``rootfs``: the dir itself without a valid stamp and stray temp dirs."""
     leftovers = sorted(rootfs.parent.glob(f".{rootfs.name}.*.tmp"))
@@ -484,10 +501,7 @@ def build_rootfs(cfg: EdgeConfig, rootfs: Path, requirements: Path = EDGE_REQUIR
                                 f"or a pin without an aarch64 cp311 wheel (see pip's output above)") from None
         if ca:
             Path(str(tmp) + ca).unlink()
-        for junk in ("/var/cache/apt/archives", "/var/lib/apt/lists"):
-            for path in Path(str(tmp) + junk).glob("*"):
-                if path.is_file() and path.name not in ("lock",):
-                    path.unlink()
+        drop_apt_caches(tmp)
 
         check = subprocess.run(inside(GUEST_PYTHON, ["-c", _CHECK_SCRIPT], env, cpuinfo=True),
                                capture_output=True, text=True, stdin=subprocess.DEVNULL)
@@ -511,8 +525,7 @@ def build_rootfs(cfg: EdgeConfig, rootfs: Path, requirements: Path = EDGE_REQUIR
             "freeze": Path(str(tmp) + GUEST_FREEZE).read_text().split(),
             "check_emulated": info,
         }
-        # Written last: a directory without it is a half-built one and is never used.
-        (tmp / ".complete").write_text(json.dumps(stamp, indent=2, sort_keys=True) + "\n")
+        write_stamp(tmp, stamp)
     log.info("emulated Pi built in %.0f s, %.0f MB, onnxruntime imports in %.1f s (emulated): %s",
              stamp["build_s"], stamp["size_bytes"] / 1e6, info["onnxruntime_import_s"], rootfs)
     return stamp
