@@ -62,6 +62,10 @@ def test_repro_writes_every_declared_output(smoke_repo):
     assert gate["passed"] and len(gate["verdicts"]) == 5
     edge_eval = json.loads((smoke_repo / "metrics/edge_eval.json").read_text())
     assert edge_eval["label"] == "emulated" and set(edge_eval["precisions"]) == {"fp32", "fp16", "int8"}
+    # fp16 and int8 over every frame; fp32 (the reference's own model, a numerics check) over the 8 latency frames
+    frames = {p: e["frames"] for p, e in edge_eval["precisions"].items()}
+    assert frames == {"fp32": 8, "fp16": edge_eval["frames"], "int8": edge_eval["frames"]} and edge_eval["frames"] > 8
+    assert edge_eval["precisions"]["fp32"]["rmse_mean"] < 1e-5
     realtime = json.loads((smoke_repo / "metrics/pil_realtime.json").read_text())
     assert [r["rate_hz"] for r in realtime["rates"]] == [50.0, 200.0]
     for r in realtime["rates"]:

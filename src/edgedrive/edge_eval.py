@@ -1,6 +1,8 @@
-"""The edge_eval stage: every precision's encoder + actor run over the whole evaluation dataset on the
-edge node (the emulated Pi by default) and on the host: RMSE of the action means against the fp32 host
-means (Table 5.4) and inference time per episode (Table 5.5). Emulated times are labelled emulated."""
+"""The edge_eval stage: every precision's encoder + actor run over the evaluation dataset on the edge
+node (the emulated Pi by default) and on the host: RMSE of the action means against the fp32 host means
+(Table 5.4) and inference time per frame (Table 5.5). FP16 and INT8 run over every frame; fp32, the
+reference's own model, over the latency frames only (see ``FULL_PASS``). Emulated times are labelled
+emulated."""
 
 from __future__ import annotations
 
@@ -15,12 +17,19 @@ import numpy as np
 from edgedrive import atomic, bundle, tracking
 from edgedrive.config import Config, EdgeConfig
 from edgedrive.dataset import load_dataset
+from edgedrive.export import evenly_spaced
 from edgedrive.stage import StageError
 from edgedrive.stats import median_spread, rmse_vs_reference
 
 log = logging.getLogger(__name__)
 
 PRECISIONS = ("fp32", "fp16", "int8")
+FULL_PASS = ("fp16", "int8")
+"""The precisions the edge runs over every dataset frame: Table 5.4's RMSE and the gate's. fp32 on the
+edge is the model the fp32 reference means came from, so its RMSE is only a numerics check (arm64
+kernels against x86 ones, about 1e-7); it runs over the ``edge.latency_frames`` evenly spaced frames
+that the timed passes use anyway. Its full pass cost 5.7 of the stage's 14 minutes on the emulated Pi
+(4,123 frames at 82 ms) and measured nothing those frames do not."""
 REPO_SRC = Path(__file__).resolve().parents[1]
 
 
@@ -32,8 +41,10 @@ def runtime_label(edge: EdgeConfig) -> str:
     ]
 
 
-def run_batch(edge: EdgeConfig, bundle_dir: Path, work: Path, precision: str, repeats: int) -> dict[str, np.ndarray]:
-    """``edgedrive.edge.batch`` on one runtime; the dataset and the bundle are mounted read-only."""
+def run_batch(
+    edge: EdgeConfig, bundle_dir: Path, work: Path, precision: str, repeats: int, dataset: str = "in.npz"
+) -> dict[str, np.ndarray]:
+    """``edgedrive.edge.batch`` on one runtime over ``work / dataset``; the bundle is mounted read-only."""
     from edgedrive.emulator import EmulatedPi
 
     if edge.runtime == "remote":
@@ -47,7 +58,7 @@ def run_batch(edge: EdgeConfig, bundle_dir: Path, work: Path, precision: str, re
         "-m", "edgedrive.edge.batch",
         "--encoder", f"{model_dir}/encoder.onnx", "--encoder-sha256", files["encoder.onnx"]["sha256"],
         "--actor", f"{model_dir}/actor.onnx", "--actor-sha256", files["actor.onnx"]["sha256"],
-        "--dataset", f"{data_dir}/in.npz", "--out", f"{data_dir}/{out_name}",
+        "--dataset", f"{data_dir}/{dataset}", "--out", f"{data_dir}/{out_name}",
         "--repeats", str(repeats), "--latency-frames", str(edge.latency_frames), "--threads", str(edge.threads),
     ]
     proc = pi.run(argv, binds=binds, env={})
@@ -87,12 +98,18 @@ def evaluate(cfg: Config) -> dict:
     with tempfile.TemporaryDirectory(prefix="edge-eval-") as tmp:
         work = Path(tmp)
         np.savez(work / "in.npz", pixels=pixels, nav=nav, episode=episode)
+        sample = evenly_spaced(len(nav), cfg.edge.latency_frames) if cfg.edge.latency_frames else np.arange(len(nav))
+        np.savez(work / "in-sample.npz", pixels=pixels[sample], nav=nav[sample], episode=episode[sample])
         for precision in PRECISIONS:
             bundle_dir = Path(cfg.paths.onnx) / precision
-            edge_out = run_batch(cfg.edge, bundle_dir, work, precision, cfg.edge.latency_repeats)
-            host_out = run_batch(host_edge, bundle_dir, work, precision, cfg.edge.latency_repeats)
-            edge_sum, host_sum = summarise(edge_out, reference, episode), summarise(host_out, reference, episode)
+            rows = slice(None) if precision in FULL_PASS else sample
+            data = "in.npz" if precision in FULL_PASS else "in-sample.npz"
+            edge_out = run_batch(cfg.edge, bundle_dir, work, precision, cfg.edge.latency_repeats, data)
+            host_out = run_batch(host_edge, bundle_dir, work, precision, cfg.edge.latency_repeats, data)
+            edge_sum = summarise(edge_out, reference[rows], episode[rows])
+            host_sum = summarise(host_out, reference[rows], episode[rows])
             report["precisions"][precision] = {
+                "frames": int(len(edge_out["means"])),
                 "rmse_per_episode": edge_sum["rmse_per_episode"],
                 "rmse_mean": edge_sum["rmse_mean"],
                 "rmse_all_frames": edge_sum["rmse_all_frames"],
