@@ -19,15 +19,15 @@ MIN_FREQUENCY = 1e-6
 """Floor on a class's frequency, so a class absent from the frames gets a finite weight."""
 
 
+def rgb_codes(rgb):
+    """One int per RGB triple of the last axis (r * 65536 + g * 256 + b), for an int64 numpy array or
+    torch tensor."""
+    return rgb[..., 0] * 65536 + rgb[..., 1] * 256 + rgb[..., 2]
+
+
 def colour_codes(palette: Sequence[Sequence[int]]) -> np.ndarray:
-    """One int per RGB colour (r * 65536 + g * 256 + b)."""
-    p = np.asarray(palette, dtype=np.int64).reshape(-1, 3)
-    return p[:, 0] * 65536 + p[:, 1] * 256 + p[:, 2]
-
-
-def _pixel_codes(frames: np.ndarray) -> np.ndarray:
-    f = frames.astype(np.int64, copy=False)
-    return f[..., 0] * 65536 + f[..., 1] * 256 + f[..., 2]
+    """One int per palette colour."""
+    return rgb_codes(np.asarray(palette, dtype=np.int64).reshape(-1, 3))
 
 
 def class_frequencies(frames: np.ndarray, palette: Sequence[Sequence[int]], chunk: int = 512) -> np.ndarray:
@@ -38,7 +38,7 @@ def class_frequencies(frames: np.ndarray, palette: Sequence[Sequence[int]], chun
     codes = colour_codes(palette)
     counts = np.zeros(len(codes), dtype=np.int64)
     for start in range(0, len(frames), chunk):
-        pix = _pixel_codes(frames[start : start + chunk])
+        pix = rgb_codes(frames[start : start + chunk].astype(np.int64))
         counts += (pix[..., None] == codes).sum(axis=tuple(range(pix.ndim)))
     total = frames.shape[0] * frames.shape[1] * frames.shape[2]
     return counts / max(total, 1)
@@ -60,8 +60,7 @@ def class_weights(frequencies: Sequence[float], power: float) -> np.ndarray:
 def pixel_weights(frames: torch.Tensor, codes: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """(B, H, W) weight of each pixel of ``frames`` (B, H, W, 3 uint8): its class's weight, or 1 for a
     colour outside the palette."""
-    f = frames.to(torch.int64)
-    pix = f[..., 0] * 65536 + f[..., 1] * 256 + f[..., 2]
+    pix = rgb_codes(frames.to(torch.int64))
     match = pix.unsqueeze(-1) == codes  # (B, H, W, K)
     known = match.any(-1)
     w = (match.to(weights.dtype) * weights).sum(-1)
@@ -75,7 +74,6 @@ def per_class_squared_error(
     (B, 3, H, W) in [0, 1], frames (B, H, W, 3) uint8."""
     target = frames.permute(0, 3, 1, 2).to(recon.dtype) / 255.0
     err = (recon - target).pow(2).sum(1)  # (B, H, W)
-    f = frames.to(torch.int64)
-    pix = f[..., 0] * 65536 + f[..., 1] * 256 + f[..., 2]
+    pix = rgb_codes(frames.to(torch.int64))
     match = (pix.unsqueeze(-1) == codes).to(err.dtype)  # (B, H, W, K)
     return (match * err.unsqueeze(-1)).sum((0, 1, 2)), match.sum((0, 1, 2))

@@ -98,12 +98,15 @@ def evaluate(cfg: Config) -> dict:
     with tempfile.TemporaryDirectory(prefix="edge-eval-") as tmp:
         work = Path(tmp)
         np.savez(work / "in.npz", pixels=pixels, nav=nav, episode=episode)
-        sample = evenly_spaced(len(nav), cfg.edge.latency_frames) if cfg.edge.latency_frames else np.arange(len(nav))
-        np.savez(work / "in-sample.npz", pixels=pixels[sample], nav=nav[sample], episode=episode[sample])
+        every = (slice(None), "in.npz")
+        sampled = every
+        if cfg.edge.latency_frames:  # 0: every frame, the sample is the whole set
+            sample = evenly_spaced(len(nav), cfg.edge.latency_frames)
+            np.savez(work / "in-sample.npz", pixels=pixels[sample], nav=nav[sample], episode=episode[sample])
+            sampled = (sample, "in-sample.npz")
         for precision in PRECISIONS:
             bundle_dir = Path(cfg.paths.onnx) / precision
-            rows = slice(None) if precision in FULL_PASS else sample
-            data = "in.npz" if precision in FULL_PASS else "in-sample.npz"
+            rows, data = every if precision in FULL_PASS else sampled
             edge_out = run_batch(cfg.edge, bundle_dir, work, precision, cfg.edge.latency_repeats, data)
             host_out = run_batch(host_edge, bundle_dir, work, precision, cfg.edge.latency_repeats, data)
             edge_sum = summarise(edge_out, reference[rows], episode[rows])

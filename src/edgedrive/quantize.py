@@ -249,7 +249,7 @@ def quantize_stage(cfg: Config) -> None:
                 actor = bundle.ACTOR_FILE
                 latent_q = run_bundle(tmp["int8"], frames, nav)[0]
                 delta = correct_output_bias(
-                    tmp["int8"] / actor, fp32 / actor, kept_float[actor][-1],
+                    tmp["int8"] / actor, fp32 / actor, output_layer(onnx.load(str(tmp["int8"] / actor))),
                     {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: nav},
                     {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
                 )

@@ -266,9 +266,10 @@ def evaluate(
     for start in range(0, len(index), batch_size):
         x = torch.from_numpy(frames[index[start : start + batch_size]])
         recon, mu, logvar = model(x)
-        loss, _, _ = vae_loss(recon, frames_to_unit(x), mu, logvar, kl_weight, weighting.of(x))
+        target = frames_to_unit(x)
+        loss, _, _ = vae_loss(recon, target, mu, logvar, kl_weight, weighting.of(x))
         total += loss.item() * len(x)
-        sq_err += (recon - frames_to_unit(x)).pow(2).sum().item()
+        sq_err += (recon - target).pow(2).sum().item()
         err, px = per_class_squared_error(recon, x, weighting.codes)
         class_err += err.double()
         class_px += px.double()
