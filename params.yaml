@@ -66,7 +66,8 @@ ppo:
   max_grad_norm: 0.5
   sigma_start: 0.4
   sigma_decay: 0.05
-  sigma_decay_every_episodes: 300
+  sigma_decay_every: 80000
+  sigma_decay_unit: frames
   sigma_min: 0.2
   actor_hidden:
   - 500

@@ -88,6 +88,8 @@ def test_smoke_differs_only_in_size():
         ("vae.val_fraction", 1.5, "vae.val_fraction"),
         ("env.min_speed_kmh", 40.0, "env.min_speed_kmh"),
         ("ppo.frames_per_batch", 100, "ppo.frames_per_batch"),
+        ("ppo.sigma_decay_unit", "iterations", "ppo.sigma_decay_unit"),
+        ("ppo.sigma_decay_every", 0, "ppo.sigma_decay_every"),
         ("collect.no_such_key", 1, "no_such_key"),
         ("edge.runtime", "docker", "edge.runtime"),
         ("pil.mode", "async", "pil.mode"),

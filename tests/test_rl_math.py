@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
 from edgedrive.agent import state_dim
-from edgedrive.ppo import build_agent, make_advantage
+from edgedrive.ppo import build_agent, exploration_sigma, make_advantage
 from edgedrive.rl_math import gae_reference, sigma_schedule
 
 
@@ -22,8 +24,15 @@ def test_sigma_schedule_thesis(episodes, expected):
 
 def test_sigma_schedule_floor_and_bad_input():
     assert sigma_schedule(10_000, 0.4, 0.05, 300, 0.1) == pytest.approx(0.1)
-    with pytest.raises(ValueError, match="episodes"):
+    with pytest.raises(ValueError, match="count must be >= 0"):
         sigma_schedule(-1, 0.4, 0.05, 300, 0.2)
+
+
+@pytest.mark.parametrize(("unit", "expected"), [("episodes", 0.3), ("frames", 0.35)])
+def test_exploration_sigma_counts_the_configured_unit(unit, expected):
+    p = SimpleNamespace(sigma_start=0.4, sigma_decay=0.05, sigma_min=0.2, sigma_decay_every=1000, sigma_decay_unit=unit)
+    # 2,000 episodes (two steps) but 1,500 frames (one step)
+    assert exploration_sigma(p, {"episodes": 2000, "frames": 1500}) == pytest.approx(expected)
 
 
 def test_gae_hand_computed():

@@ -18,7 +18,14 @@ critic_coef: 0.5
 max_grad_norm: 0.5
 sigma_start: 0.4
 sigma_decay: 0.05
-sigma_decay_every_episodes: 300
+# The thesis's four steps (0.4 -> 0.2), spread over the run by frames. Counted in episodes (the thesis's
+# 300), σ reached 0.2 at 63k of the default run's 401k frames (iteration 31 of 196): early episodes are
+# short failures, so 1,200 episodes came in the first 16 % of the frames, and the seeds' episode counts
+# (2,171, 3,232 and 2,987) made the schedule seed-dependent. In the thesis σ reached 0.2 as its 1,200
+# training episodes ended, and was 0.2 at evaluation. Here σ steps every 80k frames and reaches 0.2 at
+# 320k, so the last fifth of the run trains at the evaluation noise.
+sigma_decay_every: 80000
+sigma_decay_unit: frames
 sigma_min: 0.2
 actor_hidden: [500, 300, 100]
 critic_hidden: [500, 300, 100]

@@ -134,6 +134,10 @@ class VaeConfig:
     """Pixel weight ∝ class frequency ** -power in the reconstruction loss (0: the thesis's plain MSE)."""
 
 
+SIGMA_DECAY_UNITS = ("episodes", "frames")
+"""What the exploration schedule counts between its decay steps."""
+
+
 @dataclass
 class PpoConfig:
     """The thesis's PPO on TorchRL."""
@@ -168,8 +172,10 @@ class PpoConfig:
     """Exploration std at the start."""
     sigma_decay: float
     """Std reduction per decay step."""
-    sigma_decay_every_episodes: int
-    """Episodes between decay steps."""
+    sigma_decay_every: int
+    """Episodes or frames (``sigma_decay_unit``) between decay steps."""
+    sigma_decay_unit: str
+    """What ``sigma_decay_every`` counts: ``episodes`` (the thesis's unit) or ``frames``."""
     sigma_min: float
     """Floor of the std."""
     actor_hidden: list[int]
@@ -409,7 +415,7 @@ def _positive(cfg: Config) -> dict[str, float]:
         "ppo.clip_epsilon": cfg.ppo.clip_epsilon,
         "ppo.sigma_start": cfg.ppo.sigma_start,
         "ppo.sigma_min": cfg.ppo.sigma_min,
-        "ppo.sigma_decay_every_episodes": cfg.ppo.sigma_decay_every_episodes,
+        "ppo.sigma_decay_every": cfg.ppo.sigma_decay_every,
         "ppo.latent_clip": cfg.ppo.latent_clip,
         "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
         "ppo.select_episodes": cfg.ppo.select_episodes,
@@ -525,6 +531,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"ppo.sigma_min ({p.sigma_min}) must be <= ppo.sigma_start ({p.sigma_start})")
     if p.sigma_decay < 0:
         raise ConfigError(f"ppo.sigma_decay must be >= 0, got {p.sigma_decay}")
+    if p.sigma_decay_unit not in SIGMA_DECAY_UNITS:
+        raise ConfigError(f"ppo.sigma_decay_unit must be one of {list(SIGMA_DECAY_UNITS)}, got {p.sigma_decay_unit!r}")
     if p.frames_per_batch % p.num_workers:
         raise ConfigError(
             f"ppo.frames_per_batch ({p.frames_per_batch}) must be a multiple of ppo.num_workers ({p.num_workers})"

@@ -238,7 +238,7 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
             log.info("resumed from checkpoint %s at iteration %d (%d frames)", ckpt_path, state["iteration"], state["frames"])
         else:
             log.info("ignoring checkpoint %s: it belongs to another config or VAE", ckpt_path)
-    agent.scale.set(sigma_schedule(state["episodes"], p.sigma_start, p.sigma_decay, p.sigma_decay_every_episodes, p.sigma_min))
+    agent.scale.set(exploration_sigma(p, state))
 
     state.setdefault("selection", [])
     remaining = p.total_frames - state["frames"]
@@ -284,7 +284,7 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                     state["frames"] += frames
                     state["episodes"] += int(stats["episodes_ended"])
                     sigma_used = float(agent.scale.sigma)
-                    sigma = sigma_schedule(state["episodes"], p.sigma_start, p.sigma_decay, p.sigma_decay_every_episodes, p.sigma_min)
+                    sigma = exploration_sigma(p, state)
                     agent.scale.set(sigma)
                     collector.update_policy_weights_()
                     now = time.perf_counter()
@@ -333,6 +333,11 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
                  f"; finals {selected['final_completed']}/{p.select_final_episodes} completed, mean reward "
                  f"{selected['final_reward']:.2f}" if "final_completed" in selected else "")
     return {"state": state, "agent": agent, "latent_dim": latent_dim, "checkpoint": ckpt_path, "selected": selected}
+
+
+def exploration_sigma(p: PpoConfig, state: dict) -> float:
+    """The exploration std after ``state``'s episodes or frames (``ppo.sigma_decay_unit``)."""
+    return sigma_schedule(state[p.sigma_decay_unit], p.sigma_start, p.sigma_decay, p.sigma_decay_every, p.sigma_min)
 
 
 def grad_norm(parameters) -> float:

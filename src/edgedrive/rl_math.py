@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def sigma_schedule(episodes: int, start: float, decay: float, every_episodes: int, floor: float) -> float:
-    """The thesis's exploration std: ``start``, minus ``decay`` after every ``every_episodes`` finished
-    episodes, never below ``floor``."""
-    if episodes < 0:
-        raise ValueError(f"episodes must be >= 0, got {episodes}")
-    return max(start - decay * (episodes // every_episodes), floor)
+def sigma_schedule(count: int, start: float, decay: float, every: int, floor: float) -> float:
+    """The thesis's exploration std: ``start``, minus ``decay`` after every ``every`` finished episodes
+    (the thesis's unit) or collected frames, ``count`` so far; never below ``floor``."""
+    if count < 0:
+        raise ValueError(f"the episode or frame count must be >= 0, got {count}")
+    return max(start - decay * (count // every), floor)
 
 
 def linear_lr(frames: int, total_frames: int, lr: float, final_fraction: float) -> float:
