@@ -1,5 +1,8 @@
-# 400k frames: at 300k the lane offset was still falling on all three seeds; at the measured 278
-# frames/s this is about 24 min, inside train_ppo's 30 min budget.
+# 400k frames: at 300k the lane offset was still falling on all three seeds (σ counted in episodes).
+# train_ppo took 28.6 min at a median 295 frames/s, then 31.7 min at 262 frames/s on the same frames
+# (the machine was slower: train_vae's identical work took 6 % longer), so this sits at the edge of the
+# 30 min budget. With σ counted in frames every selection round but one from 147k frames on completed
+# 6 of 6, and the kept round was at 344k: fewer frames is the next thing to measure.
 total_frames: 400000
 frames_per_batch: 2048
 num_workers: 2
