@@ -30,6 +30,8 @@ def test_manifest_counts_and_checksums(collected):
         assert shards.sha256_file(out / entry["file"]) == entry["sha256"]
     frames, nav = shards.load_frames(out, with_nav=True)
     assert frames.shape == (600, 80, 160, 3) and frames.dtype == np.uint8 and nav.shape == (600, 5)
+    # the manifest is hashed with the frames by DVC: no timing in it, only in the stage's metrics
+    assert "seconds" in stats and "seconds" not in manifest["stats"] and "steps_per_s" not in manifest["stats"]
 
 
 def test_frames_cover_off_centre_slow_and_fast_views(collected):

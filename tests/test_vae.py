@@ -139,6 +139,15 @@ def test_save_load_round_trip(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["vae.pt"]  # no temp file left beside it
 
 
+def test_same_weights_give_the_same_file_bytes(tmp_path):
+    # DVC hashes the file: a re-run that trains the same weights must not invalidate the stages after it
+    torch.manual_seed(0)
+    model = VAE(95, H, W)
+    save_vae(tmp_path / "a" / "vae.pt", model, {"latent_dim": 95})
+    save_vae(tmp_path / "b" / "vae.pt", model, {"latent_dim": 95})
+    assert (tmp_path / "a" / "vae.pt").read_bytes() == (tmp_path / "b" / "vae.pt").read_bytes()
+
+
 def test_load_vae_missing_names_the_path(tmp_path):
     path = tmp_path / "nope.pt"
     with pytest.raises(FileNotFoundError, match=str(path)):

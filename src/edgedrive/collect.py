@@ -55,10 +55,12 @@ def collect_frames(cfg: Config, out_dir: Path, progress: bool = True) -> dict:
         "steps_per_s": round(c.frames / seconds, 1),
         **{f"outcome_{k}": int(v) for k, v in sorted(outcomes.items())},
     }
+    # The manifest is part of the frames' DVC hash: the run's timing stays out of it (it is in the metrics).
+    content = {k: v for k, v in stats.items() if k not in ("seconds", "steps_per_s")}
     shards.write_manifest(
         out_dir,
         entries,
-        {"image_shape": [cfg.env.image.height, cfg.env.image.width, 3], "seed": c.seed, "stats": stats},
+        {"image_shape": [cfg.env.image.height, cfg.env.image.width, 3], "seed": c.seed, "stats": content},
     )
     return stats
 

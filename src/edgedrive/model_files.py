@@ -1,5 +1,5 @@
-"""Loading the pipeline's own torch files (weights-only, so nothing in them can execute code), with
-errors that name the file."""
+"""The pipeline's own torch files: saved atomically with bytes that depend on their contents only, and
+loaded weights-only (nothing in them can execute code) with errors that name the file."""
 
 from __future__ import annotations
 
@@ -9,7 +9,16 @@ from pathlib import Path
 
 import torch
 
+from edgedrive import atomic
 from edgedrive.stage import StageError
+
+
+def save_checkpoint(data: dict, path: str | Path) -> None:
+    """``torch.save`` ``data`` to ``path`` atomically. Through an open file, not a path: given a path,
+    torch names the archive's inner folder after it, and the atomic write's temporary name is random, so
+    the same weights gave a new file hash (and DVC re-ran every stage downstream) on each run."""
+    with atomic.target(path) as tmp, open(tmp, "wb") as f:
+        torch.save(data, f)
 
 
 def load_checkpoint(path: str | Path, expected_format: str, what: str, stage: str) -> dict:

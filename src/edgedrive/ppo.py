@@ -39,7 +39,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from edgedrive import atomic, tracking
 from edgedrive.agent import ActorMean, Critic, FixedScale, StateBuilder, build_networks
 from edgedrive.config import Config, EnvConfig, PpoConfig
-from edgedrive.model_files import load_checkpoint
+from edgedrive.model_files import load_checkpoint, save_checkpoint
 from edgedrive.rl_math import linear_lr, sigma_schedule
 from edgedrive.sim.env import DriveEnv
 from edgedrive.state_env import make_state_env
@@ -155,23 +155,22 @@ class _Stop:
 
 
 def save_policy(path: Path, agent: Agent, cfg: Config, latent_dim: int, extra: dict) -> None:
-    with atomic.target(path) as tmp:
-        torch.save(
-            {
-                "format": POLICY_FORMAT,
-                "actor": agent.actor_mean.state_dict(),
-                "critic": agent.critic.state_dict(),
-                "latent_dim": latent_dim,
-                "actor_hidden": list(cfg.ppo.actor_hidden),
-                "critic_hidden": list(cfg.ppo.critic_hidden),
-                "latent_clip": cfg.ppo.latent_clip,
-                "nav_scale": list(cfg.ppo.nav_scale),
-                "nav_center": list(cfg.ppo.nav_center),
-                "eval_sigma": cfg.ppo.sigma_min,
-                **extra,
-            },
-            tmp,
-        )
+    save_checkpoint(
+        {
+            "format": POLICY_FORMAT,
+            "actor": agent.actor_mean.state_dict(),
+            "critic": agent.critic.state_dict(),
+            "latent_dim": latent_dim,
+            "actor_hidden": list(cfg.ppo.actor_hidden),
+            "critic_hidden": list(cfg.ppo.critic_hidden),
+            "latent_clip": cfg.ppo.latent_clip,
+            "nav_scale": list(cfg.ppo.nav_scale),
+            "nav_center": list(cfg.ppo.nav_center),
+            "eval_sigma": cfg.ppo.sigma_min,
+            **extra,
+        },
+        path,
+    )
 
 
 def load_policy(path: str | Path) -> dict:
@@ -443,20 +442,19 @@ def _finals(cfg: Config, agent: Agent, encoder: MeanEncoder, state: dict, candid
 
 
 def _save_checkpoint(path: Path, agent: Agent, optim, state: dict, fp: str, candidates: dict[int, dict] | None = None) -> None:
-    with atomic.target(path) as tmp:
-        torch.save(
-            {
-                "format": CHECKPOINT_FORMAT,
-                "fingerprint": fp,
-                "actor": agent.actor_mean.state_dict(),
-                "critic": agent.critic.state_dict(),
-                "optim": optim.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-                "state": state,
-                "candidates": candidates or {},
-            },
-            tmp,
-        )
+    save_checkpoint(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "fingerprint": fp,
+            "actor": agent.actor_mean.state_dict(),
+            "critic": agent.critic.state_dict(),
+            "optim": optim.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "state": state,
+            "candidates": candidates or {},
+        },
+        path,
+    )
 
 
 MLFLOW_NAMES = {

@@ -25,7 +25,7 @@ from edgedrive import atomic
 from edgedrive.class_weights import class_frequencies, class_weights, colour_codes, per_class_squared_error, pixel_weights
 from edgedrive.config import Config
 from edgedrive.sim.palette import CLASSES
-from edgedrive.model_files import load_checkpoint
+from edgedrive.model_files import load_checkpoint, save_checkpoint
 from edgedrive.stage import StageError
 
 log = logging.getLogger(__name__)
@@ -181,8 +181,7 @@ def save_vae(path: str | Path, model: VAE, cfg_dict: dict[str, Any] | None = Non
         "hidden": model.hidden,
         "config": dict(cfg_dict or {}),
     }
-    with atomic.target(path, suffix=".pt") as tmp:
-        torch.save(checkpoint, tmp)
+    save_checkpoint(checkpoint, path)
 
 
 def load_vae(path: str | Path) -> VAE:
