@@ -47,13 +47,20 @@ def host_policy(bundle_dir: Path, sigma: float, seed: int, threads: int = 1):
     return act
 
 
-def evaluation_episodes(cfg: Config, bundle_dir: Path, keep_frames: bool) -> Iterator[tuple[int, Episode]]:
+def evaluation_episodes(
+    cfg: Config, bundle_dir: Path, keep_frames: bool, wrap_env=None, wrap_policy=None
+) -> Iterator[tuple[int, Episode]]:
     """The evaluation episodes (``dataset.episodes`` from the route's start, episode k on seed
     ``dataset.seed + k``, sampling with ``dataset.sigma``) driven by the bundle on host onnxruntime. One
-    definition for generate_dataset and for anything compared with it (the seed study)."""
+    definition for generate_dataset and for anything compared with it (the seed study, the replay, which
+    passes ``wrap_env`` / ``wrap_policy`` to watch the env and the policy)."""
     d = cfg.dataset
     policy = host_policy(bundle_dir, d.sigma, d.seed)
+    if wrap_policy is not None:
+        policy = wrap_policy(policy)
     env = DriveEnv(cfg.env, training=False)
+    if wrap_env is not None:
+        env = wrap_env(env)
     try:
         for ep in range(d.episodes):
             yield ep, drive_episode(env, policy, seed=d.seed + ep, keep_frames=keep_frames)

@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from edgedrive.config import Config, load
-from edgedrive.dataset import host_policy
-from edgedrive.episodes import drive_episode
+from edgedrive.dataset import evaluation_episodes
 from edgedrive.sim.env import DriveEnv
 from edgedrive.sim.route import Pose, Route, wrap_delta
 from edgedrive.sim.track import KMH_PER_MS
@@ -106,24 +105,25 @@ class TrafficProbe:
 def replay(cfg: Config, episodes: set[int] | None = None):
     """Drive the dataset's episodes in order (the noise rng is shared, so each episode needs the ones
     before it); yield (episode index, summary, per-step rows, means) for those in ``episodes``."""
-    d = cfg.dataset
-    policy = host_policy(Path(cfg.paths.onnx) / "fp32", d.sigma, d.seed)
-    probe = TrafficProbe(DriveEnv(cfg.env, training=False))
+    probes: list[TrafficProbe] = []
     means: list[float] = []
 
-    def recording(pixels, nav):
-        action, mean, times = policy(pixels, nav)
-        means.append(float(mean[0]))
-        return action, mean, times
+    def probe(env: DriveEnv) -> TrafficProbe:
+        probes.append(TrafficProbe(env))
+        return probes[0]
 
-    try:
-        for ep in range(d.episodes):
-            means.clear()
-            episode = drive_episode(probe, recording, seed=d.seed + ep, keep_frames=False)
-            if episodes is None or ep in episodes:
-                yield ep, episode.summary, probe.rows, list(means)
-    finally:
-        probe.env.close()
+    def recording(policy):
+        def act(pixels, nav):
+            action, mean, times = policy(pixels, nav)
+            means.append(float(mean[0]))
+            return action, mean, times
+        return act
+
+    driven = evaluation_episodes(cfg, Path(cfg.paths.onnx) / "fp32", False, wrap_env=probe, wrap_policy=recording)
+    for ep, episode in driven:
+        if episodes is None or ep in episodes:
+            yield ep, episode.summary, probes[0].rows, list(means)
+        means.clear()
 
 
 def _fmt_ahead(row: dict) -> str:
