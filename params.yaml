@@ -51,7 +51,7 @@ vae:
   hidden: 512
   class_weight_power: 0.5
 ppo:
-  total_frames: 400000
+  total_frames: 320000
   frames_per_batch: 2048
   num_workers: 2
   ppo_epochs: 4
@@ -66,7 +66,7 @@ ppo:
   max_grad_norm: 0.5
   sigma_start: 0.4
   sigma_decay: 0.05
-  sigma_decay_every: 80000
+  sigma_decay_every: 64000
   sigma_decay_unit: frames
   sigma_min: 0.2
   actor_hidden:

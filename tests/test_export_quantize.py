@@ -338,7 +338,7 @@ def test_output_bias_correction_known_answer(tmp_path):
     x32 = rng.normal(size=(300, 3)).astype(np.float32)
     xq = x32 + np.float32(0.05)
     expected = 0.1 + weight @ np.full(3, 0.05)
-    delta = correct_output_bias(tmp_path / "int8.onnx", tmp_path / "fp32.onnx", "/out/Gemm", {"x": xq}, {"x": x32})
+    delta = correct_output_bias(tmp_path / "int8.onnx", tmp_path / "fp32.onnx", {"x": xq}, {"x": x32}, layer="/out/Gemm")
     np.testing.assert_allclose(delta, expected, atol=1e-5)
     corrected = onnx.numpy_helper.to_array(onnx.load(str(tmp_path / "int8.onnx")).graph.initializer[1])
     np.testing.assert_allclose(corrected, bias + 0.1 - expected, atol=1e-6)
@@ -346,6 +346,9 @@ def test_output_bias_correction_known_answer(tmp_path):
     np.testing.assert_allclose(error.mean(axis=0), 0.0, atol=1e-5)
     with pytest.raises(StageError, match="no node"):
         layer_outputs(tmp_path / "fp32.onnx", "/missing", {"x": x32})
+    _gemm_tanh(tmp_path / "int8.onnx", weight, bias + np.float32(0.1))
+    by_default = correct_output_bias(tmp_path / "int8.onnx", tmp_path / "fp32.onnx", {"x": xq}, {"x": x32})
+    np.testing.assert_allclose(by_default, expected, atol=1e-5)  # the output layer is found by itself
 
 
 def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):

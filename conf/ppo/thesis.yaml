@@ -1,9 +1,10 @@
-# 400k frames: at 300k the lane offset was still falling on all three seeds (σ counted in episodes).
-# train_ppo took 28.6 min at a median 295 frames/s, then 31.7 min at 262 frames/s on the same frames
-# (the machine was slower: train_vae's identical work took 6 % longer), so this sits at the edge of the
-# 30 min budget. With σ counted in frames every selection round but one from 147k frames on completed
-# 6 of 6, and the kept round was at 344k: fewer frames is the next thing to measure.
-total_frames: 400000
+# 320k frames. At 400k, train_ppo took 28.6 min at a median 295 frames/s, then 31.7 min at 262 frames/s
+# (the machine was slower: train_vae's identical work took 6 % longer): at the edge of the 30 min
+# budget. Of those 31.7 min, collection took 24.3, the PPO updates 1.3 and the 17 selection rounds
+# (14 s each) and the finals about 6. With σ counted in frames every selection round but one from 147k
+# frames on completed 6 of 6, and the kept round was at 344k; seed 1 kept its round at 197k. At 262
+# frames/s, 320k frames should take about 26 min.
+total_frames: 320000
 frames_per_batch: 2048
 num_workers: 2
 ppo_epochs: 4
@@ -25,9 +26,9 @@ sigma_decay: 0.05
 # 300), σ reached 0.2 at 63k of the default run's 401k frames (iteration 31 of 196): early episodes are
 # short failures, so 1,200 episodes came in the first 16 % of the frames, and the seeds' episode counts
 # (2,171, 3,232 and 2,987) made the schedule seed-dependent. In the thesis σ reached 0.2 as its 1,200
-# training episodes ended, and was 0.2 at evaluation. Here σ steps every 80k frames and reaches 0.2 at
-# 320k, so the last fifth of the run trains at the evaluation noise.
-sigma_decay_every: 80000
+# training episodes ended, and was 0.2 at evaluation. Here σ steps every fifth of the run (64k frames)
+# and reaches 0.2 at 256k, so the last fifth trains at the evaluation noise (as 80k steps did at 400k).
+sigma_decay_every: 64000
 sigma_decay_unit: frames
 sigma_min: 0.2
 actor_hidden: [500, 300, 100]

@@ -163,17 +163,19 @@ def layer_outputs(model_path: Path, layer: str, inputs: dict[str, np.ndarray], b
 
 
 def correct_output_bias(
-    int8_actor: Path, fp32_actor: Path, layer: str, int8_inputs: dict[str, np.ndarray], fp32_inputs: dict[str, np.ndarray]
+    int8_actor: Path, fp32_actor: Path, int8_inputs: dict[str, np.ndarray], fp32_inputs: dict[str, np.ndarray],
+    layer: str | None = None,
 ) -> np.ndarray:
     """Empirical bias correction (Nagel et al., "Data-Free Quantization", 2019) of the float output layer
-    ``layer`` of the int8 actor: the mean of its output on the calibration frames through the int8
-    pipeline minus the same through the fp32 pipeline is subtracted from the layer's bias, so that the
-    quantization error of everything before it averages out to zero instead of steering the car to one
-    side. ``int8_inputs`` are the int8 encoder's latents (+ nav), ``fp32_inputs`` the fp32 encoder's.
-    Writes ``int8_actor`` in place; returns the correction subtracted."""
+    ``layer`` of the int8 actor (by default its ``output_layer``): the mean of its output on the
+    calibration frames through the int8 pipeline minus the same through the fp32 pipeline is subtracted
+    from the layer's bias, so that the quantization error of everything before it averages out to zero
+    instead of steering the car to one side. ``int8_inputs`` are the int8 encoder's latents (+ nav),
+    ``fp32_inputs`` the fp32 encoder's. Writes ``int8_actor`` in place; returns the correction subtracted."""
     from onnx import numpy_helper
 
     model = onnx.load(str(int8_actor))
+    layer = layer or output_layer(model)
     node = _node(model, layer, int8_actor)
     if node.op_type != "Gemm" or len(node.input) < 3:
         raise StageError(f"bias correction needs a Gemm with a bias as {layer!r}, got {node.op_type}")
@@ -249,7 +251,7 @@ def quantize_stage(cfg: Config) -> None:
                 actor = bundle.ACTOR_FILE
                 latent_q = run_bundle(tmp["int8"], frames, nav)[0]
                 delta = correct_output_bias(
-                    tmp["int8"] / actor, fp32 / actor, output_layer(onnx.load(str(tmp["int8"] / actor))),
+                    tmp["int8"] / actor, fp32 / actor,
                     {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: nav},
                     {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
                 )
