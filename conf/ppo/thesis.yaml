@@ -3,7 +3,8 @@
 # budget. Of those 31.7 min, collection took 24.3, the PPO updates 1.3 and the 17 selection rounds
 # (14 s each) and the finals about 6. With σ counted in frames every selection round but one from 147k
 # frames on completed 6 of 6, and the kept round was at 344k; seed 1 kept its round at 197k. At 262
-# frames/s, 320k frames should take about 26 min.
+# frames/s, 320k frames should take about 26 min; the first run of it took 23.1 min at 293 frames/s and
+# kept its round at 246k. The collector rounds up to whole batches: 157 of 2,048, 321,536 frames.
 total_frames: 320000
 frames_per_batch: 2048
 num_workers: 2
