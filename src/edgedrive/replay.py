@@ -105,12 +105,13 @@ class TrafficProbe:
 def replay(cfg: Config, episodes: set[int] | None = None):
     """Drive the dataset's episodes in order (the noise rng is shared, so each episode needs the ones
     before it); yield (episode index, summary, per-step rows, means) for those in ``episodes``."""
-    probes: list[TrafficProbe] = []
+    traffic: TrafficProbe | None = None
     means: list[float] = []
 
     def probe(env: DriveEnv) -> TrafficProbe:
-        probes.append(TrafficProbe(env))
-        return probes[0]
+        nonlocal traffic
+        traffic = TrafficProbe(env)
+        return traffic
 
     def recording(policy):
         def act(pixels, nav):
@@ -122,7 +123,7 @@ def replay(cfg: Config, episodes: set[int] | None = None):
     driven = evaluation_episodes(cfg, Path(cfg.paths.onnx) / "fp32", False, wrap_env=probe, wrap_policy=recording)
     for ep, episode in driven:
         if episodes is None or ep in episodes:
-            yield ep, episode.summary, probes[0].rows, list(means)
+            yield ep, episode.summary, traffic.rows, list(means)
         means.clear()
 
 
