@@ -28,7 +28,7 @@ def test_scheduled_sigma_reaches_the_workers(smoke_cfg, workers):
     cfg = dataclasses.replace(smoke_cfg, ppo=dataclasses.replace(smoke_cfg.ppo, num_workers=workers, frames_per_batch=64))
     torch.manual_seed(0)
     agent = build_agent(cfg.ppo, latent_dim=95)
-    collector = make_collector(cfg, agent.policy, frames=64 * 3)
+    collector = make_collector(cfg, agent.policy, frames=64 * 3, seed=0)
     try:
         batches = iter(collector)
         first = next(batches)

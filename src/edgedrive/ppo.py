@@ -53,17 +53,19 @@ CHECKPOINT_FORMAT = "edgedrive.ppo-checkpoint/1"
 
 
 # ---- environment -------------------------------------------------------------------------------
-def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, ppo: PpoConfig, seed: int):
+def make_torchrl_env(env_cfg: EnvConfig, vae_path: str, ppo: PpoConfig, seed: int | None = None):
     """The training env as TorchRL sees it: ``GymWrapper`` over :class:`edgedrive.state_env.StateObservation`
     (frames encoded inside the worker process, so the learner sees only the 100-d state). A top-level
-    function so collector workers can rebuild it."""
+    function so collector workers can rebuild it. ``seed`` None leaves seeding to the collector
+    (:func:`make_collector`)."""
     base = GymWrapper(make_state_env(env_cfg, vae_path, ppo, training=True))
     # DriveEnv reports these as np.float64; declare them so (the reader's default spec is float32).
     base.set_info_dict_reader(
         default_info_dict_reader(list(INFO_KEYS), spec=[Unbounded((), dtype=torch.float64) for _ in INFO_KEYS])
     )
     env = TransformedEnv(base, Compose(RenameTransform(["observation"], ["state"]), RewardSum(), StepCounter()))
-    env.set_seed(seed)
+    if seed is not None:
+        env.set_seed(seed)
     return env
 
 
@@ -179,33 +181,65 @@ def load_policy(path: str | Path) -> dict:
 
 
 # ---- training ----------------------------------------------------------------------------------
-def make_collector(cfg: Config, policy, frames: int):
+LEARNER_THREADS = 2
+"""Torch threads of the learner process (the PPO updates); every collector worker runs on one."""
+
+
+COLLECTOR_SEED_OFFSET = 1000
+"""Collector seeds are drawn from (ppo.seed + this, iteration): apart from every evaluation's seeds."""
+
+
+def collector_seed(seed: int, iteration: int) -> int:
+    """The seed of a collector started at ``iteration`` (0 for a fresh run, the checkpoint's on resume):
+    a pure function of both, so a run and its resumption from the same checkpoint are reproducible."""
+    if iteration < 0:
+        raise ValueError(f"iteration must be >= 0, got {iteration}")
+    if iteration == 0:
+        return seed + COLLECTOR_SEED_OFFSET
+    return int(np.random.SeedSequence([seed + COLLECTOR_SEED_OFFSET, iteration]).generate_state(1)[0])
+
+
+def make_collector(cfg: Config, policy, frames: int, seed: int):
+    """The training collector, seeded with ``seed``.
+
+    ``set_seed`` seeds every worker's environment (worker i's seed derived from worker i-1's by TorchRL)
+    and, in each worker process, torch's and numpy's global generators, which draw the exploration
+    noise there. Unseeded, a spawned worker's torch generator starts from a random seed (torch 2.13),
+    so two runs of the same config sampled different actions from the first step on. With one worker
+    the policy samples in this process, from the generator ``train`` seeds."""
     p = cfg.ppo
-    factories = [
-        functools.partial(
-            make_torchrl_env, cfg.env, cfg.paths.vae, p, p.seed + 1000 * (i + 1)
-        )
-        for i in range(p.num_workers)
-    ]
+    factories = [functools.partial(make_torchrl_env, cfg.env, cfg.paths.vae, p) for _ in range(p.num_workers)]
     if p.num_workers == 1:
-        return Collector(
+        collector = Collector(
             factories[0],
             policy,
             frames_per_batch=p.frames_per_batch,
             total_frames=frames,
             auto_register_policy_transforms=False,
         )
-    return MultiSyncCollector(
-        factories,
-        policy,
-        frames_per_batch=p.frames_per_batch,
-        total_frames=frames,
-        cat_results="stack",
-        auto_register_policy_transforms=False,
-        # Workers keep a private copy of the weights (and of the σ buffer) and see new ones only after
-        # update_policy_weights_(): no rollout mixes two policy versions.
-        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-    )
+    else:
+        collector = MultiSyncCollector(
+            factories,
+            policy,
+            frames_per_batch=p.frames_per_batch,
+            total_frames=frames,
+            # stacked in worker order (not arrival order): the same batch whichever worker finishes first
+            cat_results="stack",
+            auto_register_policy_transforms=False,
+            # Workers keep a private copy of the weights (and of the σ buffer) and see new ones only after
+            # update_policy_weights_(): no rollout mixes two policy versions.
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        )
+    collector.set_seed(seed)
+    return collector
+
+
+def deterministic_torch(threads: int) -> None:
+    """Torch settings under which the same inputs give the same bits: deterministic kernels only (an op
+    without one raises instead of varying) and a fixed thread count (a float reduction's order follows
+    how it is split over threads)."""
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(threads)
 
 
 def train(cfg: Config, progress_every: int = 1) -> dict:
@@ -246,9 +280,9 @@ def train(cfg: Config, progress_every: int = 1) -> dict:
     selector = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval() if p.select_every_iterations > 0 else None
 
     if remaining > 0:
-        collector = make_collector(cfg, agent.policy, remaining)
+        collector = make_collector(cfg, agent.policy, remaining, collector_seed(p.seed, state["iteration"]))
         # after the collector: with one worker its env is built in this process and sets 1 thread
-        torch.set_num_threads(2)
+        deterministic_torch(LEARNER_THREADS)
         t_last = time.perf_counter()
         try:
             with _Stop():
@@ -570,6 +604,10 @@ def selection_csv(rounds: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+TIMING_METRICS = ("seconds", "frames_per_s_median")
+"""Metrics measured in wall-clock time: in train_ppo.json and MLflow, never in the policy file."""
+
+
 def train_and_record(cfg: Config) -> dict:
     """Train (resuming when a checkpoint matches), evaluate, and write the policy, its metrics, the
     per-iteration CSV and the learning-curve PNG; log them to the active MLflow run. The metrics."""
@@ -626,7 +664,10 @@ def train_and_record(cfg: Config) -> dict:
     atomic.write_text(plots / "selection.csv", selection_csv(state["selection"]))
     atomic.write_text(plots / "finals.csv", selection_csv(state.get("finals", [])))
     plot_history(history, curves)
-    save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": metrics})
+    # the policy file carries the driving figures, not the timings: its bytes (and DVC hash) must follow
+    # from the params and seed alone
+    driving = {k: v for k, v in metrics.items() if k not in TIMING_METRICS}
+    save_policy(Path(cfg.paths.policy), agent, cfg, result["latent_dim"], {"metrics": driving})
     atomic.write_json(Path(cfg.paths.metrics) / "train_ppo.json", metrics)
     mlflow.log_metrics({f"final/{k}": float(v) for k, v in metrics.items()})
     for artifact in (plots / "iterations.csv", plots / "selection.csv", plots / "finals.csv", curves, Path(cfg.paths.metrics) / "train_ppo.json"):
