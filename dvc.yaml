@@ -108,15 +108,25 @@ stages:
     deps:
       - pipeline/quantize.py
       - src/edgedrive/quantize.py
+      - src/edgedrive/mixed_precision.py
+      - src/edgedrive/dataset.py
+      - src/edgedrive/episodes.py
+      - src/edgedrive/edge/models.py
       - src/edgedrive/export.py
       - src/edgedrive/bundle.py
+      - src/edgedrive/stats.py
+      - src/edgedrive/sim
       - ${paths.onnx}/fp32
       - ${paths.frames}
     params:
       - quantize
+      - env
+      - dataset.sigma
     outs:
       - ${paths.onnx}/fp16
       - ${paths.onnx}/int8
+      - ${paths.reports}/quantize.md:
+          cache: false
     metrics:
       - ${paths.metrics}/quantize.json:
           cache: false

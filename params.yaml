@@ -113,7 +113,11 @@ quantize:
   float_output_layer:
   - actor
   bias_correction: true
-  float_nav_layer: true
+  rmse_budget: 0.004
+  max_float_layers: 4
+  search_episodes: 4
+  search_frames: 1024
+  search_seed: 4000000
 edge:
   runtime: rootfs
   host: 127.0.0.1

@@ -1,4 +1,4 @@
-"""DVC stage train_seed@<seed> (seeds/dvc.yaml): one extra PPO seed trained, exported and evaluated like the main agent."""
+"""DVC stage train_seed@<seed> (seeds/dvc.yaml): one extra PPO seed trained and exported like the main agent."""
 
 import sys
 

@@ -1,7 +1,9 @@
-# The training-seed study (issue 4), apart from the main DAG so that `dvc repro` stays the one-seed
-# pipeline: `dvc repro seeds/dvc.yaml` trains the seeds.extra PPO seeds on the main pipeline's VAE (it
-# runs the main stages it needs first), evaluates each like generate_dataset, and tabulates them with
-# ppo.seed's generate_dataset result. Every stage runs from the repository root (wdir: ..).
+# The training-seed study, apart from the main DAG so that `dvc repro` stays the one-seed pipeline:
+# `dvc repro seeds/dvc.yaml` trains the seeds.extra PPO seeds on the main pipeline's VAE (it runs the
+# main stages it needs first), then runs the main pipeline's generate_dataset, quantize, edge_eval, pil
+# and gates on each seed's files (nothing registered), and tabulates every seed with ppo.seed's main
+# pipeline results. Every stage runs from the repository root (wdir: ..); each stage's deps are those of
+# the main stage it repeats.
 vars:
   - ../params.yaml
 
@@ -19,8 +21,7 @@ stages:
         - src/edgedrive/rl_math.py
         - src/edgedrive/state_env.py
         - src/edgedrive/export.py
-        - src/edgedrive/dataset.py
-        - src/edgedrive/episodes.py
+        - src/edgedrive/bundle.py
         - src/edgedrive/sim
         - ${paths.vae}
         - ${paths.frames}
@@ -28,13 +29,13 @@ stages:
         - env
         - ppo
         - export
-        - dataset
       outs:
-        - ${paths.seeds}/${item}/model
+        - ${paths.seeds}/${item}/model/policy.pt
+        - ${paths.seeds}/${item}/model/onnx/fp32
       metrics:
-        - ${paths.seeds}/${item}/metrics/eval.json:
-            cache: false
         - ${paths.seeds}/${item}/metrics/train_ppo.json:
+            cache: false
+        - ${paths.seeds}/${item}/metrics/export.json:
             cache: false
       plots:
         - ${paths.seeds}/${item}/plots/train_ppo/iterations.csv:
@@ -46,6 +47,129 @@ stages:
         - ${paths.seeds}/${item}/reports/ppo_learning_curves.png:
             cache: false
 
+  generate_dataset_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/seed_stage.py generate_dataset ${item}
+      deps:
+        - pipeline/seed_stage.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/dataset.py
+        - src/edgedrive/episodes.py
+        - src/edgedrive/edge/models.py
+        - src/edgedrive/sim
+        - ${paths.seeds}/${item}/model/onnx/fp32
+      params:
+        - env
+        - dataset
+      outs:
+        - ${paths.seeds}/${item}/data/eval
+      metrics:
+        - ${paths.seeds}/${item}/metrics/generate_dataset.json:
+            cache: false
+
+  quantize_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/seed_stage.py quantize ${item}
+      deps:
+        - pipeline/seed_stage.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/quantize.py
+        - src/edgedrive/mixed_precision.py
+        - src/edgedrive/dataset.py
+        - src/edgedrive/episodes.py
+        - src/edgedrive/edge/models.py
+        - src/edgedrive/export.py
+        - src/edgedrive/bundle.py
+        - src/edgedrive/stats.py
+        - src/edgedrive/sim
+        - ${paths.seeds}/${item}/model/onnx/fp32
+        - ${paths.frames}
+      params:
+        - quantize
+        - env
+        - dataset.sigma
+      outs:
+        - ${paths.seeds}/${item}/model/onnx/fp16
+        - ${paths.seeds}/${item}/model/onnx/int8
+        - ${paths.seeds}/${item}/reports/quantize.md:
+            cache: false
+      metrics:
+        - ${paths.seeds}/${item}/metrics/quantize.json:
+            cache: false
+
+  edge_eval_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/seed_stage.py edge_eval ${item}
+      deps:
+        - pipeline/seed_stage.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/edge_eval.py
+        - src/edgedrive/emulator.py
+        - src/edgedrive/edge
+        - docker/edge-requirements.txt
+        - ${paths.seeds}/${item}/model/onnx/fp32
+        - ${paths.seeds}/${item}/model/onnx/fp16
+        - ${paths.seeds}/${item}/model/onnx/int8
+        - ${paths.seeds}/${item}/data/eval
+      params:
+        - edge
+      metrics:
+        - ${paths.seeds}/${item}/metrics/edge_eval.json:
+            cache: false
+
+  pil_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/seed_stage.py pil ${item}
+      deps:
+        - pipeline/seed_stage.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/pil.py
+        - src/edgedrive/episodes.py
+        - src/edgedrive/emulator.py
+        - src/edgedrive/edge
+        - src/edgedrive/sim
+        - ${paths.seeds}/${item}/model/onnx/fp32
+        - ${paths.seeds}/${item}/model/onnx/fp16
+        - ${paths.seeds}/${item}/model/onnx/int8
+        - ${paths.seeds}/${item}/metrics/generate_dataset.json
+      params:
+        - env
+        - edge
+        - pil
+        - dataset.seed
+      metrics:
+        - ${paths.seeds}/${item}/metrics/pil.json:
+            cache: false
+
+  gate_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/seed_stage.py gate ${item}
+      deps:
+        - pipeline/seed_stage.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/gates.py
+        - ${paths.seeds}/${item}/metrics/edge_eval.json
+        - ${paths.seeds}/${item}/metrics/pil.json
+        - ${paths.seeds}/${item}/metrics/generate_dataset.json
+      params:
+        - gates
+      outs:
+        - ${paths.seeds}/${item}/reports/gate.md:
+            cache: false
+      metrics:
+        - ${paths.seeds}/${item}/metrics/gate.json:
+            cache: false
+
   seeds_table:
     wdir: ..
     cmd: python pipeline/seeds_table.py
@@ -53,6 +177,10 @@ stages:
       - pipeline/seeds_table.py
       - src/edgedrive/seeds.py
       - ${paths.metrics}/generate_dataset.json
+      - ${paths.metrics}/quantize.json
+      - ${paths.metrics}/edge_eval.json
+      - ${paths.metrics}/pil.json
+      - ${paths.metrics}/gate.json
       - ${paths.plots}/train_ppo/iterations.csv
       - ${paths.seeds}
     params:

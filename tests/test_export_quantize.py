@@ -78,6 +78,7 @@ def staged(tmp_path_factory) -> dict:
         policy=str(root / "models" / "policy.pt"),
         onnx=str(root / "models" / "onnx"),
         metrics=str(root / "metrics"),
+        reports=str(root / "reports"),
         dataset=str(root / "no-such-eval-dataset"),  # calibration must never look here
     )
     cfg = dataclasses.replace(cfg, paths=paths)
@@ -199,9 +200,12 @@ def test_sizes_shrink_with_precision_and_are_reported(staged):
     assert sizes["fp16"]["actor"] < sizes["fp32"]["actor"]
     metrics = json.loads((Path(staged["cfg"].paths.metrics) / "quantize.json").read_text())
     assert metrics["size_bytes"] == sizes
-    assert metrics["rmse_label"].startswith("calibration frames, host")
-    sanity = metrics["rmse_vs_fp32_calibration_frames_host"]
-    assert 0 < sanity["fp16"]["mean"] < 0.01 and 0 < sanity["int8"]["mean"] < 0.1, sanity
+    assert metrics["rmse_label"].startswith("host onnxruntime")
+    sanity = metrics["rmse_vs_fp32_host"]
+    for frames in ("calibration", "search"):
+        assert 0 < sanity["fp16"][frames]["mean"] < 0.01 and 0 < sanity["int8"][frames]["mean"] < 0.1, sanity
+    # the INT8 bundle on disk is the one the search measured
+    assert sanity["int8"]["search"]["mean"] == pytest.approx(metrics["int8_search"]["rmse"], rel=1e-6)
     assert metrics["calibration_frames"] == 64
 
 
@@ -252,61 +256,48 @@ def _input_scales(model: onnx.ModelProto) -> dict[str, float]:
 def test_int8_actor_quantizes_latent_and_nav_apart(staged, tmp_path):
     """No Concat of latent and nav in the actor graph: with the nav layer quantized too, each input gets
     its own INT8 scale (the standardised nav features do not share the latent's range)."""
-    from edgedrive.quantize import quantize_int8
+    from edgedrive.quantize import output_layer, preprocess, quantize_int8
 
     fp32 = onnx_root(staged) / "fp32" / "actor.onnx"
     assert "Concat" not in {n.op_type for n in onnx.load(str(fp32)).graph.node}
     rng = np.random.default_rng(0)
     calibration = {"latent": rng.normal(0.0, 3.0, (64, LATENT)).astype(np.float32),
                    "nav": rng.normal([6.25, 0, 0, 0, 0], [0.7, 0.22, 0.34, 0.41, 0.094], (64, 5)).astype(np.float32)}
-    quantize_int8(fp32, tmp_path / "actor.onnx", calibration, True, "MinMax", float_output_layer=True)
+    preprocess(fp32, tmp_path / "pre.onnx")
+    last = output_layer(onnx.load(str(tmp_path / "pre.onnx")))
+    quantize_int8(tmp_path / "pre.onnx", tmp_path / "actor.onnx", calibration, True, "MinMax", exclude=[last])
     by_input = _input_scales(onnx.load(str(tmp_path / "actor.onnx")))
     assert set(by_input) == {"latent", "nav"} and by_input["latent"] != by_input["nav"]
 
 
-def test_int8_actor_keeps_its_nav_and_output_layers_float(staged):
-    """quantize.float_output_layer = [actor] and float_nav_layer: the Gemm the nav features reach first and
-    the last Gemm read float weights (and the nav features are not quantized), the others INT8 ones."""
-    from edgedrive.quantize import input_layer, output_layer
+def _float_and_int8_layers(model: onnx.ModelProto) -> tuple[set[str], set[str]]:
+    """Names of the Conv/Gemm/MatMul nodes that read float weights, and of those that read INT8 ones."""
+    dequantized = {n.output[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    layers = [n for n in model.graph.node if n.op_type in ("Conv", "Gemm", "MatMul")]
+    int8 = {n.name for n in layers if set(n.input[1:2]) & dequantized}
+    return {n.name for n in layers} - int8, int8
+
+
+def test_int8_bundle_keeps_float_exactly_the_reported_layers(staged):
+    """quantize.json's int8_float_nodes (the fixed output layer + what the search chose) are the layers
+    that read float weights in the INT8 bundle; every other layer reads INT8 weights."""
+    from edgedrive.quantize import output_layer
 
     cfg: Config = staged["cfg"]
-    assert cfg.quantize.float_output_layer == ["actor"] and cfg.quantize.float_nav_layer
-    model = onnx.load(str(onnx_root(staged) / "int8" / "actor.onnx"))
-    dequantized = {n.output[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
-    gemms = [n for n in model.graph.node if n.op_type in ("Gemm", "MatMul")]
-    nav_layer = next(g for g in gemms if g.name == input_layer(model, "nav"))
-    assert gemms[-1].name == output_layer(model) and nav_layer is not gemms[-1]
-    floats = {nav_layer.name, gemms[-1].name}
-    assert all(not set(g.input[1:2]) & dequantized for g in gemms if g.name in floats)  # float weights
-    assert all(set(g.input[1:2]) & dequantized for g in gemms if g.name not in floats)  # INT8 weights
-    assert set(_input_scales(model)) == {"latent"}
     metrics = json.loads((Path(cfg.paths.metrics) / "quantize.json").read_text())
-    assert metrics["int8_float_nodes"] == {"encoder.onnx": [], "actor.onnx": [nav_layer.name, gemms[-1].name]}
-
-
-def test_input_layer_follows_elementwise_nodes(tmp_path):
-    """input_layer: x → Sub → Div → Gemm is that Gemm, not the first Gemm of the graph (which y feeds)."""
-    from onnx import TensorProto, helper
-
-    from edgedrive.quantize import input_layer
-
-    w = onnx.numpy_helper.from_array(np.ones((2, 2), np.float32), "W")
-    c = onnx.numpy_helper.from_array(np.ones(2, np.float32), "c")
-    graph = helper.make_graph(
-        [helper.make_node("Gemm", ["y", "W"], ["gy"], name="/y/Gemm"),
-         helper.make_node("Sub", ["x", "c"], ["xs"], name="/Sub"),
-         helper.make_node("Div", ["xs", "c"], ["xd"], name="/Div"),
-         helper.make_node("Gemm", ["xd", "W"], ["gx"], name="/x/Gemm"),
-         helper.make_node("Add", ["gx", "gy"], ["out"], name="/Add")],
-        "g",
-        [helper.make_tensor_value_info(n, TensorProto.FLOAT, [None, 2]) for n in ("x", "y")],
-        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [None, 2])],
-        [w, c],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    assert input_layer(model, "x") == "/x/Gemm" and input_layer(model, "y") == "/y/Gemm"
-    with pytest.raises(StageError, match="no input"):
-        input_layer(model, "z")
+    search = metrics["int8_search"]
+    assert search["met_budget"] and search["rmse"] <= cfg.quantize.rmse_budget
+    for name in bundle.FILES:
+        model = onnx.load(str(onnx_root(staged) / "int8" / name))
+        floats, int8 = _float_and_int8_layers(model)
+        assert floats == set(metrics["int8_float_nodes"][name]), name
+        assert int8, name
+        if name == "actor.onnx":
+            assert output_layer(model) in floats  # quantize.float_output_layer = [actor]
+    assert search["fixed_float"] == [f"actor.onnx:{output_layer(onnx.load(str(onnx_root(staged) / 'int8' / 'actor.onnx')))}"]
+    assert set(search["contributions"]) == {f"{l['model']}:{l['node']}" for l in search["layers"]} - set(search["fixed_float"])
+    report = (Path(cfg.paths.reports) / "quantize.md").read_text()
+    assert "Search path" in report and "contribution" in report
 
 
 def _gemm_tanh(path: Path, weight: np.ndarray, bias: np.ndarray) -> None:
@@ -365,8 +356,8 @@ def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
     frames, nav = calibration_sample(frames, nav, cfg.quantize.calibration_frames, cfg.quantize.seed)
     root = onnx_root(staged)
-    layer = output_layer(onnx.load(str(root / "int8" / "actor.onnx")))  # the corrected one, not the nav layer
-    assert layer == metrics["int8_float_nodes"]["actor.onnx"][-1]
+    layer = output_layer(onnx.load(str(root / "int8" / "actor.onnx")))
+    assert layer in metrics["int8_float_nodes"]["actor.onnx"]
     outputs = {}
     for precision in ("fp32", "int8"):
         latent, _ = run_bundle(root / precision, frames, nav)

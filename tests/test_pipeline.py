@@ -45,6 +45,7 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "metrics/export.json",
         "metrics/generate_dataset.json",
         "metrics/quantize.json",
+        "reports/quantize.md",
         "metrics/edge_eval.json",
         "metrics/pil.json",
         "metrics/pil_realtime.json",
@@ -99,7 +100,7 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{smoke_repo / 'mlflow.db'}")
     exp = client.get_experiment_by_name("edgedrive")
     runs = client.search_runs([exp.experiment_id])
-    by_stage = {r.data.tags["stage"]: r for r in runs}
+    by_stage = {r.data.tags["stage"]: r for r in runs if "seed_study" not in r.data.tags}
     assert STAGES <= set(by_stage) <= STAGES | SEED_STAGES
     for run in runs:
         assert run.data.tags["git_commit"]

@@ -53,7 +53,7 @@ def test_seed_config_moves_every_written_path_under_the_seed() -> None:
     scfg = seed_config(cfg, 2)
     assert scfg.ppo.seed == 2 and cfg.ppo.seed == 0  # a copy
     root = Path(cfg.paths.seeds) / "2"
-    for key in ("policy", "onnx", "ppo_checkpoint", "metrics", "plots", "reports"):
+    for key in ("policy", "onnx", "ppo_checkpoint", "metrics", "plots", "reports", "dataset"):
         assert Path(getattr(scfg.paths, key)).is_relative_to(root), key
     assert scfg.paths.vae == cfg.paths.vae and scfg.paths.frames == cfg.paths.frames  # the main pipeline's
     with pytest.raises(ConfigError, match="not in seeds.extra"):
@@ -79,15 +79,31 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
     for seed in extra:
         run = smoke_repo / params["paths"]["seeds"] / str(seed)
         assert (run / "model" / "policy.pt").is_file()
-        assert (run / "model" / "onnx" / "fp32" / "manifest.json").is_file()
-        evaluated = json.loads((run / "metrics" / "eval.json").read_text())
-        assert evaluated["seed"] == seed and len(evaluated["episodes"]) == episodes
-        assert table["seeds"][str(seed)] == evaluated["row"]
+        for precision in ("fp32", "fp16", "int8"):
+            assert (run / "model" / "onnx" / precision / "manifest.json").is_file()
+        assert (run / "data" / "eval" / "episodes.json").is_file()  # the seed's own evaluation dataset
+        metrics = {n: json.loads((run / "metrics" / f"{n}.json").read_text())
+                   for n in ("generate_dataset", "quantize", "edge_eval", "pil", "gate")}
+        assert len(metrics["generate_dataset"]["episodes"]) == episodes
+        row = table["seeds"][str(seed)]
+        assert row["completed"] == metrics["generate_dataset"]["completed"]
+        # the seed's own INT8 bundle, searched on its own policy, judged on its own dataset
+        assert row["int8_rmse"] == metrics["edge_eval"]["precisions"]["int8"]["rmse_mean"]
+        assert metrics["quantize"]["int8_search"]["met_budget"]
+        assert row["int8_float_layers"] == len(metrics["quantize"]["int8_search"]["float_layers"])
+        assert row["gates_passed"] == sum(v["passed"] for v in metrics["gate"]["verdicts"])
+        assert row["gates"] == 5 and row["distance_ratio"] == metrics["pil"]["distance_ratio"]
         assert (run / "plots" / "train_ppo" / "iterations.csv").is_file()
-    # the main seed's row is generate_dataset's own evaluation
+        assert (run / "reports" / "quantize.md").is_file() and (run / "reports" / "gate.md").is_file()
+    # the main seed's row is the main pipeline's own evaluation and verdict
     main = json.loads((smoke_repo / "metrics" / "generate_dataset.json").read_text())
-    assert table["seeds"][str(params["ppo"]["seed"])]["completed"] == main["completed"]
-    assert set(table["across_seeds"]) == {"completed", "collisions", "distance_m", "reward", "speed_kmh", "mean_abs_offset_m"}
+    main_row = table["seeds"][str(params["ppo"]["seed"])]
+    assert main_row["completed"] == main["completed"]
+    main_gate = json.loads((smoke_repo / "metrics" / "gate.json").read_text())
+    assert main_row["gates_passed"] == sum(v["passed"] for v in main_gate["verdicts"])
+    assert set(table["across_seeds"]) == {"completed", "collisions", "distance_m", "reward", "speed_kmh", "mean_abs_offset_m",
+                                          "int8_rmse", "int8_float_layers", "distance_ratio", "gates_passed"}
+    assert "INT8 RMSE vs fp32 (edge)" in (smoke_repo / "reports" / "seeds.md").read_text()
     assert "mean ± std" in (smoke_repo / "reports" / "seeds.md").read_text()
     assert (smoke_repo / "reports" / "seeds_learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     # MLflow holds the table

@@ -35,6 +35,8 @@ dataset:
   episodes: 3
 quantize:
   calibration_frames: 64
+  search_episodes: 1
+  search_frames: 64
 pil:
   episodes: 3  # gates.runs medians need 3 runs
   realtime_episodes: 1

@@ -113,8 +113,9 @@ def run_sb3(cfg: Config) -> dict[str, float]:
 
     threads = torch.get_num_threads()
     cpu0, t0 = _cpu_seconds(), time.perf_counter()
-    # the same per-worker seeds as ours (edgedrive.ppo.make_collector), and TorchRL's start method: spawned
-    # workers are this process's children, so their CPU time counts in cpu_share (forkserver's would not)
+    # distinct seeded worker envs (ours are seeded by TorchRL's set_seed, edgedrive.ppo.make_collector; the
+    # throughput comparison does not need the same episodes), and TorchRL's start method: spawned workers
+    # are this process's children, so their CPU time counts in cpu_share (forkserver's would not)
     venv = SubprocVecEnv(
         [functools.partial(_sb3_env, cfg, p.seed + 1000 * (i + 1)) for i in range(p.num_workers)], start_method="spawn"
     )

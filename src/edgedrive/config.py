@@ -245,13 +245,21 @@ class QuantizeConfig:
     seed: int
     """Seed of the calibration frame choice."""
     float_output_layer: list[str]
-    """Models (encoder, actor) whose last Gemm/MatMul layer stays float in the INT8 graph."""
-    float_nav_layer: bool
-    """The actor's nav layer (the Gemm that takes the 5 standardised nav features) stays float in the
-    INT8 graph: 5 x hidden weights, the inputs the throttle and the steering answer most finely."""
+    """Models (encoder, actor) whose last Gemm/MatMul layer always stays float in the INT8 graph."""
     bias_correction: bool
     """Empirical bias correction of the actor's float output layer on the calibration frames (needs
     actor in float_output_layer)."""
+    rmse_budget: float
+    """The INT8 bundle's action-mean RMSE against fp32 that the mixed-precision search must meet on the
+    search frames; at most gates.int8_rmse_max, with room for the evaluation dataset's own spread."""
+    max_float_layers: int
+    """The most layers the search may keep float beyond float_output_layer; past it the stage fails."""
+    search_episodes: int
+    """Episodes the fp32 bundle drives to give the search frames."""
+    search_frames: int
+    """Frames, evenly spaced over those episodes, that every candidate bundle is measured on."""
+    search_seed: int
+    """Episode k of the search drives seed search_seed + k: never one of the evaluation dataset's."""
 
 
 @dataclass
@@ -427,6 +435,9 @@ def _positive(cfg: Config) -> dict[str, float]:
         "dataset.episodes": cfg.dataset.episodes,
         "dataset.sigma": cfg.dataset.sigma,
         "quantize.calibration_frames": cfg.quantize.calibration_frames,
+        "quantize.rmse_budget": cfg.quantize.rmse_budget,
+        "quantize.search_episodes": cfg.quantize.search_episodes,
+        "quantize.search_frames": cfg.quantize.search_frames,
         "edge.connect_timeout_s": cfg.edge.connect_timeout_s,
         "edge.reply_timeout_s": cfg.edge.reply_timeout_s,
         "edge.threads": cfg.edge.threads,
@@ -477,6 +488,18 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {cfg.quantize.float_output_layer}")
     if cfg.quantize.bias_correction and "actor" not in cfg.quantize.float_output_layer:
         raise ConfigError("quantize.bias_correction corrects the actor's float output layer: add actor to quantize.float_output_layer")
+    q = cfg.quantize
+    if q.rmse_budget > cfg.gates.int8_rmse_max:
+        raise ConfigError(f"quantize.rmse_budget ({q.rmse_budget}) must not exceed gates.int8_rmse_max ({cfg.gates.int8_rmse_max})")
+    if q.max_float_layers < 0:
+        raise ConfigError(f"quantize.max_float_layers must be >= 0, got {q.max_float_layers}")
+    evaluation = range(cfg.dataset.seed, cfg.dataset.seed + cfg.dataset.episodes)
+    search = range(q.search_seed, q.search_seed + q.search_episodes)
+    if set(evaluation) & set(search) or cfg.pil.seed in search:
+        raise ConfigError(
+            f"quantize.search_seed: the search episodes' seeds {search.start}..{search.stop - 1} overlap the evaluation "
+            f"dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): the search must not see them"
+        )
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
     if cfg.ppo.select_finalists < 1:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from edgedrive import atomic, bundle, tracking
-from edgedrive.config import Config
+from edgedrive.config import Config, EnvConfig
 from edgedrive.edge.models import load_policy_pair
 from edgedrive.episodes import Episode, drive_episode, table_means
 from edgedrive.sim.env import DriveEnv
@@ -47,6 +47,25 @@ def host_policy(bundle_dir: Path, sigma: float, seed: int, threads: int = 1):
     return act
 
 
+def bundle_episodes(
+    env_cfg: EnvConfig, bundle_dir: Path, sigma: float, first_seed: int, episodes: int, keep_frames: bool,
+    wrap_env=None, wrap_policy=None,
+) -> Iterator[tuple[int, Episode]]:
+    """``episodes`` episodes from the route's start, episode k on seed ``first_seed + k``, driven by the
+    bundle on host onnxruntime sampling with ``sigma`` (its generator seeded with ``first_seed``)."""
+    policy = host_policy(bundle_dir, sigma, first_seed)
+    if wrap_policy is not None:
+        policy = wrap_policy(policy)
+    env = DriveEnv(env_cfg, training=False)
+    if wrap_env is not None:
+        env = wrap_env(env)
+    try:
+        for ep in range(episodes):
+            yield ep, drive_episode(env, policy, seed=first_seed + ep, keep_frames=keep_frames)
+    finally:
+        env.close()
+
+
 def evaluation_episodes(
     cfg: Config, bundle_dir: Path, keep_frames: bool, wrap_env=None, wrap_policy=None
 ) -> Iterator[tuple[int, Episode]]:
@@ -55,17 +74,7 @@ def evaluation_episodes(
     definition for generate_dataset and for anything compared with it (the seed study, the replay, which
     passes ``wrap_env`` / ``wrap_policy`` to watch the env and the policy)."""
     d = cfg.dataset
-    policy = host_policy(bundle_dir, d.sigma, d.seed)
-    if wrap_policy is not None:
-        policy = wrap_policy(policy)
-    env = DriveEnv(cfg.env, training=False)
-    if wrap_env is not None:
-        env = wrap_env(env)
-    try:
-        for ep in range(d.episodes):
-            yield ep, drive_episode(env, policy, seed=d.seed + ep, keep_frames=keep_frames)
-    finally:
-        env.close()
+    return bundle_episodes(cfg.env, bundle_dir, d.sigma, d.seed, d.episodes, keep_frames, wrap_env, wrap_policy)
 
 
 def write_episode(directory: Path, index: int, episode: Episode) -> dict:

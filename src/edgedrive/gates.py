@@ -105,17 +105,30 @@ def _read(path: Path, stage: str) -> dict:
     return json.loads(path.read_text())
 
 
+def evaluate_gates(cfg: Config) -> tuple[list[Verdict], dict, dict, dict]:
+    """The verdicts on the metrics in ``paths.metrics`` (edge_eval, pil, generate_dataset), and those three."""
+    metrics_dir = Path(cfg.paths.metrics)
+    edge_eval = _read(metrics_dir / "edge_eval.json", "edge_eval")
+    pil = _read(metrics_dir / "pil.json", "pil")
+    host = _read(metrics_dir / "generate_dataset.json", "generate_dataset")
+    return verdicts(cfg.gates, edge_eval, pil), edge_eval, pil, host
+
+
+def write_verdicts(cfg: Config, results: list[Verdict], extra: dict | None = None) -> dict:
+    """gate.json and gate.md in ``paths.metrics`` / ``paths.reports``; the report written."""
+    report = {"passed": all(v.passed for v in results), "verdicts": [asdict(v) for v in results], **(extra or {})}
+    atomic.write_json(Path(cfg.paths.metrics) / "gate.json", report)
+    atomic.write_text(Path(cfg.paths.reports) / "gate.md", gate_markdown(results))
+    return report
+
+
 def gate_stage(cfg: Config) -> None:
     """DVC stage ``gate``."""
     import mlflow
 
     metrics_dir = Path(cfg.paths.metrics)
-    edge_eval = _read(metrics_dir / "edge_eval.json", "edge_eval")
-    pil = _read(metrics_dir / "pil.json", "pil")
-    host = _read(metrics_dir / "generate_dataset.json", "generate_dataset")
-    results = verdicts(cfg.gates, edge_eval, pil)
+    results, edge_eval, pil, host = evaluate_gates(cfg)
     passed = all(v.passed for v in results)
-    report = {"passed": passed, "verdicts": [asdict(v) for v in results]}
     with tracking.stage_run("gate", cfg) as run:
         mlflow.log_metrics({f"gate/{v.gate}": v.value for v in results})
         mlflow.log_metrics({f"gate/{v.gate}_passed": float(v.passed) for v in results})
@@ -138,15 +151,29 @@ def gate_stage(cfg: Config) -> None:
             )
             client.set_registered_model_alias(name, "candidate", mv.version)
             versions[precision] = mv.version
-        report["registered"] = {MODEL_PREFIX + p: v for p, v in versions.items()}
-        atomic.write_json(metrics_dir / "gate.json", report)
-        atomic.write_text(Path(cfg.paths.reports) / "gate.md", gate_markdown(results))
+        write_verdicts(cfg, results, {"registered": {MODEL_PREFIX + p: v for p, v in versions.items()}})
         mlflow.log_artifact(str(metrics_dir / "gate.json"))
     for v in results:
         log.info("gate %-22s %s", v.gate, v.text())
     if not passed:
         failed = ", ".join(v.gate for v in results if not v.passed)
         raise GateFailed(f"gates failed: {failed} (see {metrics_dir / 'gate.json'}); versions registered as failed")
+
+
+def study_gate_stage(cfg: Config) -> None:
+    """The gates of a seed-study run (``seeds/dvc.yaml``): the same verdicts, recorded in its gate.json
+    and MLflow, but nothing registered (a study's models are not candidates) and no failure exit, so
+    the study tabulates every seed's verdicts."""
+    import mlflow
+
+    results, *_ = evaluate_gates(cfg)
+    with tracking.stage_run("gate", cfg):
+        mlflow.log_metrics({f"gate/{v.gate}": v.value for v in results})
+        mlflow.log_metrics({f"gate/{v.gate}_passed": float(v.passed) for v in results})
+        write_verdicts(cfg, results)
+        mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
+    for v in results:
+        log.info("seed %d gate %-22s %s", cfg.ppo.seed, v.gate, v.text())
 
 
 def gate_markdown(results: list[Verdict]) -> str:

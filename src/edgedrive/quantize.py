@@ -9,14 +9,24 @@
   edge is judged on. The actor is calibrated on the fp32 encoder's latents of those frames and their
   recorded nav features, i.e. on the inputs it will see. ``quantize_dynamic`` is not used: it also
   quantizes the convolutions with per-call activation ranges and was 5x slower here.
+- Mixed precision: the layers that stay float are chosen per trained model so that the INT8 bundle's
+  action-mean RMSE against fp32 meets ``quantize.rmse_budget`` on the search frames (the fp32 policy
+  driving episodes whose seeds the evaluation dataset does not use): :mod:`edgedrive.mixed_precision`
+  searches, :class:`Int8Builder` builds and measures each candidate. Every candidate reuses one
+  pre-processing and one calibration per model (onnxruntime's ``calibration_cache_path``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import logging
+import shutil
 import tempfile
-from collections.abc import Iterator
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +37,11 @@ from onnxruntime.transformers.float16 import convert_float_to_float16
 from onnxruntime.transformers.onnx_model import OnnxModel
 
 from edgedrive import atomic, bundle
-from edgedrive.config import Config
-from edgedrive.export import ort_session, run_bundle
+from edgedrive.config import Config, QuantizeConfig
+from edgedrive.export import evenly_spaced, ort_session, run_bundle
+from edgedrive.mixed_precision import Layer, SearchResult, greedy_float_layers, quantizable_layers, search_markdown
 from edgedrive.stage import StageError
+from edgedrive.stats import rmse_vs_reference
 
 log = logging.getLogger(__name__)
 
@@ -47,9 +59,9 @@ CALIBRATION_METHODS = {
     "Entropy": CalibrationMethod.Entropy,
     "Percentile": CalibrationMethod.Percentile,
 }
-SANITY_LABEL = "calibration frames, host"
-"""The RMSE this stage reports is a sanity check on the calibration frames on this host; the gate
-figure is edge_eval's RMSE on the evaluation dataset on the (emulated) Pi."""
+SANITY_LABEL = "host onnxruntime, calibration and search frames (not the gate figure)"
+"""The RMSEs this stage reports are measured on this host on the calibration and search frames; the
+gate figure is edge_eval's RMSE on the evaluation dataset on the (emulated) Pi."""
 
 
 def calibration_sample(frames: np.ndarray, nav: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -91,52 +103,36 @@ def output_layer(model: onnx.ModelProto) -> str:
     return names[-1]
 
 
-def input_layer(model: onnx.ModelProto, input_name: str) -> str:
-    """The name of the first Gemm / MatMul node (in topological order) that the graph input
-    ``input_name`` reaches, through whatever elementwise nodes lie between (the actor's nav features
-    pass a Sub and a Div, the standardisation, before their Gemm)."""
-    if input_name not in {i.name for i in model.graph.input}:
-        raise StageError(f"the model has no input {input_name!r}")
-    reached = {input_name}
-    for node in model.graph.node:
-        if not reached & set(node.input):
-            continue
-        if node.op_type in ("Gemm", "MatMul"):
-            return node.name
-        reached |= set(node.output)
-    raise StageError(f"input {input_name!r} reaches no Gemm or MatMul layer to keep in float")
+def preprocess(src: Path, dst: Path) -> None:
+    """onnxruntime's quantization pre-processing (symbolic shape inference + graph optimisation), as its
+    quantizer recommends before ``quantize_static``."""
+    quant_pre_process(str(src), str(dst))
 
 
 def quantize_int8(
-    src: Path, dst: Path, calibration: dict[str, np.ndarray], per_channel: bool, method: str,
-    float_output_layer: bool = False, float_input_layer: str | None = None,
-) -> list[str]:
-    """Static QDQ int8, calibrated on ``calibration`` (input name → array), after onnxruntime's
-    pre-processing (symbolic shape inference + graph optimisation), as its quantizer recommends. With
-    ``float_output_layer`` the last Gemm / MatMul stays float; with ``float_input_layer`` (a graph
-    input's name) the first one that input reaches. The names of the nodes kept float."""
-    with tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
-        pre = Path(work) / src.name
-        quant_pre_process(str(src), str(pre))
-        model = onnx.load(str(pre))
-        excluded = [input_layer(model, float_input_layer)] if float_input_layer else []
-        if float_output_layer:
-            excluded.append(output_layer(model))
-        quantize_static(
-            str(pre),
-            str(dst),
-            ArrayReader(calibration),
-            quant_format=QuantFormat.QDQ,
-            per_channel=per_channel,
-            reduce_range=False,
-            activation_type=ACTIVATION_TYPE,
-            weight_type=WEIGHT_TYPE,
-            calibrate_method=CALIBRATION_METHODS[method],
-            nodes_to_exclude=excluded,
-        )
+    pre: Path, dst: Path, calibration: dict[str, np.ndarray], per_channel: bool, method: str,
+    exclude: list[str] | tuple[str, ...] = (), only: list[str] | None = None, cache: Path | None = None,
+) -> None:
+    """Static QDQ int8 of the pre-processed model ``pre``, calibrated on ``calibration`` (input name →
+    array). ``exclude``: node names kept float; ``only``: quantize these nodes and no other. ``cache``:
+    onnxruntime's calibration cache (written on first use, read after), so that many variants of one
+    model are calibrated once (the activation ranges do not depend on which nodes are quantized)."""
+    quantize_static(
+        str(pre),
+        str(dst),
+        ArrayReader(calibration),
+        quant_format=QuantFormat.QDQ,
+        per_channel=per_channel,
+        reduce_range=False,
+        activation_type=ACTIVATION_TYPE,
+        weight_type=WEIGHT_TYPE,
+        calibrate_method=CALIBRATION_METHODS[method],
+        nodes_to_quantize=only,
+        nodes_to_exclude=list(exclude),
+        calibration_cache_path=cache,
+    )
     onnx.checker.check_model(str(dst))
     ort_session(dst)
-    return excluded
 
 
 def _node(model: onnx.ModelProto, layer: str, where: Path) -> onnx.NodeProto:
@@ -192,11 +188,6 @@ def correct_output_bias(
     return delta
 
 
-def rmse(a: np.ndarray, b: np.ndarray) -> float:
-    """Root mean squared difference over all elements."""
-    return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
-
-
 def size_table(sizes: dict[str, dict[str, int]]) -> str:
     """Markdown of bytes per model per precision (the thesis's Table 5.3)."""
     rows = ["| model | " + " | ".join(sizes) + " |", "|---|" + "---|" * len(sizes)]
@@ -212,8 +203,164 @@ def _bundle_dirs(onnx_root: str, precisions: tuple[str, ...]) -> Iterator[dict[s
         yield {p: stack.enter_context(atomic.directory(bundle.bundle_dir(onnx_root, p))) for p in precisions}
 
 
+@dataclass
+class FrameSet:
+    """Frames with their nav features and the fp32 bundle's latents and action means on them."""
+
+    frames: np.ndarray
+    nav: np.ndarray
+    latent32: np.ndarray
+    mean32: np.ndarray
+
+    @classmethod
+    def of(cls, fp32: Path, frames: np.ndarray, nav: np.ndarray) -> "FrameSet":
+        latent, mean = run_bundle(fp32, frames, nav)
+        return cls(frames, nav.astype(np.float32), latent, mean)
+
+
+class Int8Builder:
+    """INT8 bundles of the fp32 bundle for any set of layers kept float, each built once (cached by that
+    set) from one pre-processing and one calibration per model; the actor's float output layer is
+    bias-corrected on the calibration frames when ``quantize.bias_correction``."""
+
+    def __init__(self, fp32: Path, work: Path, calibration: FrameSet, q: QuantizeConfig) -> None:
+        self.fp32, self.work, self.calibration, self.q = fp32, work, calibration, q
+        self.inputs = {
+            bundle.ENCODER_FILE: {bundle.ENCODER_INPUT: calibration.frames},
+            bundle.ACTOR_FILE: {bundle.ACTOR_INPUTS[0]: calibration.latent32, bundle.ACTOR_INPUTS[1]: calibration.nav},
+        }
+        self.pre: dict[str, Path] = {}
+        self.fixed: list[str] = []
+        self.layers: list[Layer] = []
+        for name in bundle.FILES:
+            self.pre[name] = work / "pre" / name
+            self.pre[name].parent.mkdir(parents=True, exist_ok=True)
+            preprocess(fp32 / name, self.pre[name])
+            model = onnx.load(str(self.pre[name]))
+            self.layers += quantizable_layers(model, name)
+            if name.removesuffix(".onnx") in q.float_output_layer:
+                self.fixed.append(f"{name}:{output_layer(model)}")
+        self.corrections: dict[str, list[float]] = {}
+        self._built: dict[tuple, Path] = {}
+
+    def _nodes(self, name: str, keys: Iterable[str]) -> list[str]:
+        return sorted(k.split(":", 1)[1] for k in keys if k.split(":", 1)[0] == name)
+
+    def _model(self, name: str, exclude: list[str], only: list[str] | None, tag: str) -> Path:
+        key = (name, tuple(exclude), None if only is None else tuple(only))
+        if key not in self._built:
+            dst = self.work / "models" / f"{len(self._built):03d}-{tag}-{name}"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            quantize_int8(self.pre[name], dst, self.inputs[name], self.q.per_channel, self.q.calibrate_method,
+                          exclude=exclude, only=only, cache=self.work / f"calibration-{name}.json")
+            self._built[key] = dst
+        return self._built[key]
+
+    def _directory(self, files: dict[str, Path]) -> Path:
+        directory = self.work / "bundles" / hashlib.sha256(repr(sorted((k, str(v)) for k, v in files.items())).encode()).hexdigest()[:16]
+        if not directory.is_dir():
+            directory.mkdir(parents=True)
+            for name, path in files.items():
+                shutil.copyfile(path, directory / name)
+        return directory
+
+    def bundle(self, float_layers: frozenset[str]) -> Path:
+        """A directory with the INT8 encoder and actor, the fixed float layers and ``float_layers`` kept
+        float, the actor's output bias corrected (the correction depends on the INT8 encoder too)."""
+        keys = set(float_layers) | set(self.fixed)
+        encoder = self._model(bundle.ENCODER_FILE, self._nodes(bundle.ENCODER_FILE, keys), None, "int8")
+        actor = self._model(bundle.ACTOR_FILE, self._nodes(bundle.ACTOR_FILE, keys), None, "int8")
+        directory = self._directory({bundle.ENCODER_FILE: encoder, bundle.ACTOR_FILE: actor})
+        marker = directory / ".bias-corrected"
+        if self.q.bias_correction and not marker.exists():
+            c = self.calibration
+            latent_q = run_bundle(directory, c.frames, c.nav)[0]
+            delta = correct_output_bias(
+                directory / bundle.ACTOR_FILE, self.fp32 / bundle.ACTOR_FILE,
+                {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: c.nav},
+                {bundle.ACTOR_INPUTS[0]: c.latent32, bundle.ACTOR_INPUTS[1]: c.nav},
+            )
+            marker.write_text(json.dumps([float(d) for d in delta]))
+        return directory
+
+    def correction(self, directory: Path) -> list[float]:
+        """The output-bias correction applied in ``directory`` (empty without bias correction)."""
+        marker = directory / ".bias-corrected"
+        return json.loads(marker.read_text()) if marker.exists() else []
+
+    def single_layer(self, layer: Layer) -> Path:
+        """A bundle in which ``layer`` alone is INT8 (its model's other layers and the other model float)."""
+        quantized = self._model(layer.model, [], [layer.node], "only")
+        other = next(n for n in bundle.FILES if n != layer.model)
+        return self._directory({layer.model: quantized, other: self.fp32 / other})
+
+
+def bundle_rmse(directory: Path, frames: FrameSet) -> float:
+    """Action-mean RMSE of the bundle in ``directory`` against the fp32 bundle's on ``frames``."""
+    mean = run_bundle(directory, frames.frames, frames.nav)[1]
+    if not np.isfinite(mean).all():
+        raise StageError(f"the bundle in {directory} gives non-finite action means")
+    return rmse_vs_reference(mean, frames.mean32)
+
+
+def host_ms_per_frame(directory: Path, frames: FrameSet, count: int = 32, repeats: int = 3) -> float:
+    """Median over ``repeats`` of the mean host time (1 thread, batch 1) of encoder + actor per frame."""
+    encoder = ort_session(directory / bundle.ENCODER_FILE)
+    actor = ort_session(directory / bundle.ACTOR_FILE)
+    n = min(count, len(frames.frames))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(n):
+            latent = encoder.run(None, {bundle.ENCODER_INPUT: frames.frames[i : i + 1]})[0]
+            actor.run(None, {bundle.ACTOR_INPUTS[0]: latent, bundle.ACTOR_INPUTS[1]: frames.nav[i : i + 1]})
+        times.append((time.perf_counter() - start) / n * 1e3)
+    return float(np.median(times))
+
+
+def bundle_bytes(directory: Path) -> int:
+    return sum((directory / name).stat().st_size for name in bundle.FILES)
+
+
+def search_frames(cfg: Config, fp32: Path) -> FrameSet:
+    """The frames the mixed-precision search is measured on: the fp32 bundle drives
+    ``quantize.search_episodes`` episodes (seeds from ``quantize.search_seed``, which the config keeps
+    apart from the evaluation dataset's, σ = ``dataset.sigma``), then ``quantize.search_frames`` of
+    their frames, evenly spaced. What the policy sees when it drives, not collect's exploration."""
+    from edgedrive.dataset import bundle_episodes
+
+    q = cfg.quantize
+    pixels, nav = [], []
+    for _, episode in bundle_episodes(cfg.env, fp32, cfg.dataset.sigma, q.search_seed, q.search_episodes, keep_frames=True):
+        pixels.append(episode.arrays["pixels"])
+        nav.append(episode.arrays["nav"])
+    frames, navs = np.concatenate(pixels), np.concatenate(nav)
+    pick = evenly_spaced(len(frames), q.search_frames)
+    return FrameSet.of(fp32, frames[pick], navs[pick])
+
+
+def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig) -> dict:
+    """Contributions, the greedy search and each step's costs; the chosen bundle's directory."""
+    layers = [layer for layer in builder.layers if layer.key not in builder.fixed]
+    contributions = {layer.key: bundle_rmse(builder.single_layer(layer), frames) for layer in layers}
+    result = greedy_float_layers(layers, lambda keys: bundle_rmse(builder.bundle(keys), frames), q.rmse_budget,
+                                 q.max_float_layers)
+    macs = {layer.key: layer.macs for layer in builder.layers}
+    costs = []
+    for step in result.steps:
+        directory = builder.bundle(frozenset(step.float_layers))
+        costs.append({
+            "size_bytes": bundle_bytes(directory),
+            "float_macs": int(sum(macs[k] for k in {*step.float_layers, *builder.fixed})),
+            "host_ms_per_frame": host_ms_per_frame(directory, frames),
+        })
+    chosen = builder.bundle(frozenset(result.float_layers))
+    return {"result": result, "contributions": contributions, "costs": costs, "directory": chosen}
+
+
 def quantize_stage(cfg: Config) -> None:
-    """The DVC stage: fp32 bundle + collect frames → fp16 and int8 bundles, sizes and a sanity RMSE."""
+    """The DVC stage: fp32 bundle + collect frames → fp16 and int8 bundles (the INT8 layers kept float
+    chosen to meet the RMSE budget), sizes, the search report and sanity RMSEs."""
     import mlflow
 
     from edgedrive import shards, tracking
@@ -227,73 +374,91 @@ def quantize_stage(cfg: Config) -> None:
             f"frames in {cfg.paths.frames} are {list(frames.shape[1:])}, the bundle {fp32} expects "
             f"{manifest['image_shape']}"
         )
-    frames, nav = calibration_sample(frames, nav, q.calibration_frames, q.seed)
-    latent32, mean32 = run_bundle(fp32, frames, nav)
-    calibration = {
-        bundle.ENCODER_FILE: {bundle.ENCODER_INPUT: frames},
-        bundle.ACTOR_FILE: {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
-    }
-    log.info("calibrating on %d frames from %s (seed %d)", len(frames), cfg.paths.frames, q.seed)
+    calibration = FrameSet.of(fp32, *calibration_sample(frames, nav, q.calibration_frames, q.seed))
+    log.info("calibrating on %d frames from %s (seed %d)", len(calibration.frames), cfg.paths.frames, q.seed)
+    search = search_frames(cfg, fp32)
+    log.info("search frames: %d from %d fp32 episodes (seeds %d..%d)", len(search.frames), q.search_episodes,
+             q.search_seed, q.search_seed + q.search_episodes - 1)
 
     metrics_json = Path(cfg.paths.metrics) / "quantize.json"
-    with tracking.stage_run("quantize", cfg):
+    report_md = Path(cfg.paths.reports) / "quantize.md"
+    with tracking.stage_run("quantize", cfg), tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
+        builder = Int8Builder(fp32, Path(work), calibration, q)
+        found = search_int8(builder, search, q)
+        result: SearchResult = found["result"]
+        for step in result.steps:
+            log.info("search: %s float -> RMSE %.5f", step.added or "nothing", step.rmse)
+        if not result.met_budget:
+            raise StageError(
+                f"INT8 cannot meet quantize.rmse_budget {q.rmse_budget:g} with up to {q.max_float_layers} layers kept "
+                f"float (RMSE {result.rmse:.5f} on the search frames with {result.float_layers}): raise "
+                "quantize.max_float_layers, or fine-tune the policy for quantization; no bundle was written"
+            )
         with _bundle_dirs(cfg.paths.onnx, ("fp16", "int8")) as tmp:
-            kept_float: dict[str, list[str]] = {}
             for name in bundle.FILES:
                 convert_fp16(fp32 / name, tmp["fp16"] / name)
-                kept_float[name] = quantize_int8(
-                    fp32 / name, tmp["int8"] / name, calibration[name], q.per_channel, q.calibrate_method,
-                    float_output_layer=name.removesuffix(".onnx") in q.float_output_layer,
-                    float_input_layer=bundle.ACTOR_INPUTS[1] if name == bundle.ACTOR_FILE and q.float_nav_layer else None,
-                )
-            corrections: dict[str, list[float]] = {}
-            if q.bias_correction:
-                actor = bundle.ACTOR_FILE
-                latent_q = run_bundle(tmp["int8"], frames, nav)[0]
-                delta = correct_output_bias(
-                    tmp["int8"] / actor, fp32 / actor,
-                    {bundle.ACTOR_INPUTS[0]: latent_q, bundle.ACTOR_INPUTS[1]: nav},
-                    {bundle.ACTOR_INPUTS[0]: latent32, bundle.ACTOR_INPUTS[1]: nav},
-                )
-                corrections[actor] = [float(d) for d in delta]
-                log.info("int8 actor: output bias corrected by %s (calibration frames)", np.round(-delta, 5))
+                shutil.copyfile(found["directory"] / name, tmp["int8"] / name)
             manifests = {"fp32": manifest}
-            sanity: dict[str, dict[str, float]] = {}
+            sanity: dict[str, dict[str, dict[str, float]]] = {}
             for precision, directory in tmp.items():
                 manifests[precision] = bundle.write_manifest(
                     directory, precision, manifest["latent_dim"], manifest["image_shape"], manifest["eval_sigma"],
                     manifest["source"],
                 )
-                latent, mean = run_bundle(directory, frames, nav)
-                if not (np.isfinite(latent).all() and np.isfinite(mean).all()):
-                    raise StageError(f"the {precision} models give non-finite outputs on the calibration frames")
-                sanity[precision] = {"mean": rmse(mean, mean32), "latent": rmse(latent, latent32)}
+                sanity[precision] = {}
+                for label, fs in (("calibration", calibration), ("search", search)):
+                    latent, mean = run_bundle(directory, fs.frames, fs.nav)
+                    if not (np.isfinite(latent).all() and np.isfinite(mean).all()):
+                        raise StageError(f"the {precision} models give non-finite outputs on the {label} frames")
+                    sanity[precision][label] = {"mean": rmse_vs_reference(mean, fs.mean32),
+                                                "latent": rmse_vs_reference(latent, fs.latent32)}
         sizes = {
             p: {name.removesuffix(".onnx"): m["files"][name]["bytes"] for name in bundle.FILES}
             for p, m in manifests.items()
         }
+        kept_float = {name: builder._nodes(name, [*builder.fixed, *result.float_layers]) for name in bundle.FILES}
         metrics = {
             "size_bytes": sizes,
-            "rmse_vs_fp32_calibration_frames_host": sanity,
-            "rmse_label": SANITY_LABEL + " (a sanity check, not the gate figure)",
-            "calibration_frames": len(frames),
+            "rmse_vs_fp32_host": sanity,
+            "rmse_label": SANITY_LABEL,
+            "rmse_budget": q.rmse_budget,
+            "int8_search": {
+                "rmse": result.rmse,
+                "met_budget": result.met_budget,
+                "fixed_float": builder.fixed,
+                "float_layers": result.float_layers,
+                "layers": [asdict(layer) for layer in builder.layers],
+                "contributions": found["contributions"],
+                "steps": [{**asdict(s), **c} for s, c in zip(result.steps, found["costs"])],
+                "bundles_measured": len(result.tried) + len(found["contributions"]),
+                "search_frames": len(search.frames),
+                "search_episodes": q.search_episodes,
+                "search_seed": q.search_seed,
+            },
+            "calibration_frames": len(calibration.frames),
             "calibrate_method": q.calibrate_method,
             "per_channel": q.per_channel,
             "int8_float_nodes": kept_float,
-            "int8_output_bias_correction": corrections,
+            "int8_output_bias_correction": {bundle.ACTOR_FILE: builder.correction(found["directory"])} if q.bias_correction else {},
             "activation_type": ACTIVATION_TYPE.name,
             "weight_type": WEIGHT_TYPE.name,
         }
         atomic.write_json(metrics_json, metrics)
+        atomic.write_text(report_md, size_table(sizes) + "\n" + search_markdown(
+            builder.layers, found["contributions"], builder.fixed, result, found["costs"], q.rmse_budget))
         mlflow.log_metrics(
             {f"size_bytes_{model}_{p}": float(b) for p, per in sizes.items() for model, b in per.items()}
-            | {f"calib_host_rmse_{what}_{p}": v for p, per in sanity.items() for what, v in per.items()}
+            | {f"host_rmse_{what}_{p}_{frames_}": v for p, per in sanity.items() for frames_, d in per.items() for what, v in d.items()}
+            | {"int8_search_rmse": result.rmse, "int8_float_layers": float(len(result.float_layers)),
+               "int8_bundles_measured": float(metrics["int8_search"]["bundles_measured"])}
         )
-        mlflow.set_tags({"calib_host_rmse": SANITY_LABEL, "activation_type": ACTIVATION_TYPE.name})
+        mlflow.set_tags({"host_rmse": SANITY_LABEL, "activation_type": ACTIVATION_TYPE.name,
+                         "int8_float_layers": ", ".join(result.float_layers) or "none"})
         mlflow.log_text(size_table(sizes), "table_5_3_sizes.md")
         mlflow.log_artifact(str(metrics_json))
+        mlflow.log_artifact(str(report_md))
         for p in ("fp16", "int8"):
             mlflow.log_artifact(str(bundle.bundle_dir(cfg.paths.onnx, p) / bundle.MANIFEST_FILE), artifact_path=p)
     for p, per in sanity.items():
-        log.info("%s: action-mean RMSE vs fp32 %.5f (%s)", p, per["mean"], SANITY_LABEL)
+        log.info("%s: action-mean RMSE vs fp32 %s (%s)", p, {k: round(v["mean"], 6) for k, v in per.items()}, SANITY_LABEL)
     log.info("sizes (bytes):\n%s", size_table(sizes))

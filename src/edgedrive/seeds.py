@@ -1,12 +1,17 @@
-"""The training-seed study: is the driver a property of the method or of one lucky seed?
+"""The training-seed study: is the driver, and the verdict on it, a property of the method or of one
+lucky seed?
 
 ``train_seed`` trains PPO with one extra seed on the main pipeline's frozen VAE (everything else as
-``train_ppo``), exports its fp32 bundle (parity-checked, as ``export``) and drives the evaluation episodes
-exactly as ``generate_dataset`` does (host onnxruntime, ``dataset.episodes`` episodes, σ = ``dataset.sigma``,
-the same episode seeds), without keeping frames. ``seeds_table`` puts those next to ``ppo.seed``'s own
-``generate_dataset`` result: per seed the completions, collisions and the episode means of distance,
-reward, speed and lane offset; across seeds their mean ± sample std (ddof 1). Outputs:
-``metrics/seeds.json``, ``reports/seeds.md``, ``reports/seeds_learning_curves.png`` and an MLflow run.
+``train_ppo``) and exports its fp32 bundle (parity-checked, as ``export``). Then the main pipeline's own
+stages run on that seed's files (:func:`seed_config` moves every path a stage writes under
+``<paths.seeds>/<seed>/``): ``generate_dataset`` (the same episode seeds and σ), ``quantize`` (the
+mixed-precision search on that seed's policy), ``edge_eval`` and ``pil`` on the emulated Pi, and the
+gates (:func:`edgedrive.gates.study_gate_stage`: verdicts recorded, nothing registered).
+``seeds_table`` puts every seed side by side with ``ppo.seed``'s own main-pipeline results: per seed
+the completions, collisions, the episode means of distance, reward, speed and lane offset, the INT8
+action-mean RMSE on the (emulated) edge, the layers INT8 kept float, the PIL distance ratio and the gates
+passed; across seeds their mean ± sample std (ddof 1). Outputs: ``metrics/seeds.json``,
+``reports/seeds.md``, ``reports/seeds_learning_curves.png`` and an MLflow run.
 
 Run with ``dvc repro seeds/dvc.yaml`` (after, or together with, the main pipeline).
 """
@@ -28,8 +33,11 @@ from edgedrive.stage import StageError
 
 log = logging.getLogger(__name__)
 
-COLUMNS = ("completed", "collisions", "distance_m", "reward", "speed_kmh", "mean_abs_offset_m")
-"""Per seed: counts over its evaluation episodes, then episode means."""
+DRIVING = ("completed", "collisions", "distance_m", "reward", "speed_kmh", "mean_abs_offset_m")
+"""Per seed: counts over its evaluation episodes (fp32, host), then episode means."""
+VERDICT = ("int8_rmse", "int8_float_layers", "distance_ratio", "gates_passed")
+"""Per seed: the quantized model on the edge and the gates on it."""
+COLUMNS = DRIVING + VERDICT
 LABELS = {
     "completed": "route completed",
     "collisions": "collisions",
@@ -37,8 +45,15 @@ LABELS = {
     "reward": "reward",
     "speed_kmh": "speed (km/h)",
     "mean_abs_offset_m": "mean abs lane offset (m)",
+    "int8_rmse": "INT8 RMSE vs fp32 (edge)",
+    "int8_float_layers": "INT8 layers kept float by the search",
+    "distance_ratio": "INT8 PIL distance / host",
+    "gates_passed": "gates passed",
 }
-EVAL_FILE = "eval.json"
+FORMATS = {"completed": "{:.0f}", "collisions": "{:.0f}", "int8_rmse": "{:.5f}", "int8_float_layers": "{:.0f}",
+           "distance_ratio": "{:.4f}", "gates_passed": "{:.0f}"}
+SEED_STAGES = ("generate_dataset", "quantize", "edge_eval", "pil", "gate")
+"""The main pipeline's stages that seeds/dvc.yaml runs again on each extra seed's files."""
 
 
 def seed_dir(cfg: Config, seed: int) -> Path:
@@ -58,11 +73,23 @@ def seed_config(cfg: Config, seed: int) -> Config:
     p.onnx = str(root / "model" / "onnx")
     p.ppo_checkpoint = str(root / "checkpoints")
     p.metrics, p.plots, p.reports = (str(root / d) for d in ("metrics", "plots", "reports"))
+    p.dataset = str(root / "data" / "eval")
     out.seeds.extra = [s for s in cfg.seeds.extra if s != seed] + [cfg.ppo.seed]  # keeps validate's rule
     return validate(out)
 
 
 # ---- pure summaries ------------------------------------------------------------------------------
+def verdict_row(edge_eval: dict, quantize: dict, pil: dict, gate: dict) -> dict[str, float]:
+    """One seed's quantization and gate figures from its edge_eval, quantize, pil and gate metrics."""
+    return {
+        "int8_rmse": float(edge_eval["precisions"]["int8"]["rmse_mean"]),
+        "int8_float_layers": float(len(quantize["int8_search"]["float_layers"])),
+        "distance_ratio": float(pil["distance_ratio"]),
+        "gates_passed": float(sum(bool(v["passed"]) for v in gate["verdicts"])),
+        "gates": float(len(gate["verdicts"])),
+    }
+
+
 def seed_row(episodes: list[dict]) -> dict[str, float]:
     """One seed's row from its evaluation episodes (generate_dataset's per-episode rows)."""
     if not episodes:
@@ -78,7 +105,7 @@ def seed_row(episodes: list[dict]) -> dict[str, float]:
 def across_seeds(rows: dict[int, dict[str, float]]) -> dict[str, dict[str, float]]:
     """Mean and sample standard deviation (ddof 1; NaN for a single seed) of every column over seeds."""
     out: dict[str, dict[str, float]] = {}
-    for key in COLUMNS:
+    for key in (k for k in COLUMNS if all(k in r for r in rows.values())):
         values = np.asarray([r[key] for r in rows.values()], dtype=float)
         out[key] = {"mean": float(values.mean()), "std": float(values.std(ddof=1)) if len(values) > 1 else math.nan}
     return out
@@ -88,33 +115,25 @@ def markdown_table(rows: dict[int, dict[str, float]], summary: dict[str, dict[st
     seeds = sorted(rows)
     head = "| | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std |"
     lines = [head, "|---" * (len(seeds) + 2) + "|"]
-    for key in COLUMNS:
-        fmt = "{:.0f}" if key in ("completed", "collisions") else "{:.2f}"
+    for key in (k for k in COLUMNS if k in summary):
+        fmt = FORMATS.get(key, "{:.2f}")
         cells = [fmt.format(rows[s][key]) for s in seeds]
         m = summary[key]
-        spread = f"{m['mean']:.2f} ± {m['std']:.2f}"
+        spread_fmt = "{:.5f}" if key == "int8_rmse" else "{:.4f}" if key == "distance_ratio" else "{:.2f}"
+        spread = f"{spread_fmt.format(m['mean'])} ± {spread_fmt.format(m['std'])}"
         lines.append(f"| {LABELS[key]} | " + " | ".join(cells) + f" | {spread} |")
-    n = int(next(iter(rows.values()))["episodes"])
+    first = next(iter(rows.values()))
+    n = int(first["episodes"])
     lines.append("")
     lines.append(f"Each seed: {n} evaluation episodes on the host (fp32, σ 0.2); counts are out of {n}.")
+    if "gates" in first:
+        lines.append(f"INT8 on the edge: RMSE over those episodes' frames; gates passed out of {int(first['gates'])}.")
     return "\n".join(lines) + "\n"
 
 
 # ---- stages --------------------------------------------------------------------------------------
-def evaluate_bundle(cfg: Config, bundle_dir: Path) -> list[dict]:
-    """generate_dataset's episodes (same seeds, σ, episode count) with the bundle in ``bundle_dir``;
-    the per-episode rows only."""
-    from edgedrive.dataset import evaluation_episodes
-
-    rows = []
-    for ep, episode in evaluation_episodes(cfg, bundle_dir, keep_frames=False):
-        rows.append({"episode": ep, **episode.summary})
-        log.info("episode %d: %s", ep, {k: rows[-1][k] for k in ("distance_m", "reward", "outcome", "steps")})
-    return rows
-
-
 def train_seed_stage(cfg: Config, seed: int) -> None:
-    """DVC stage ``train_seed@<seed>``."""
+    """DVC stage ``train_seed@<seed>``: train_ppo and export on the seed's files."""
     from edgedrive.export import export_fp32
     from edgedrive.ppo import train_and_record
 
@@ -122,33 +141,46 @@ def train_seed_stage(cfg: Config, seed: int) -> None:
         raise FileNotFoundError(f"VAE model not found: {cfg.paths.vae} (run the main pipeline's train_vae stage)")
     scfg = seed_config(cfg, seed)
     with tracking.stage_run("train_seed", scfg, {"seed": str(seed)}):
-        import mlflow
-
         train_and_record(scfg)
-        export_fp32(scfg)
-        rows = evaluate_bundle(scfg, Path(scfg.paths.onnx) / "fp32")
-        row = seed_row(rows)
-        path = Path(scfg.paths.metrics) / EVAL_FILE
-        atomic.write_json(path, {"seed": seed, "episodes": rows, "row": row})
-        mlflow.log_metrics({f"eval/{k}": v for k, v in row.items()})
-        mlflow.log_artifact(str(path))
-        log.info("seed %d: %s", seed, row)
+        atomic.write_json(Path(scfg.paths.metrics) / "export.json", export_fp32(scfg))
+
+
+def seed_stage(stage: str, cfg: Config, seed: int) -> None:
+    """DVC stage ``<stage>_seed@<seed>``: the main pipeline's ``stage`` on the seed's files."""
+    from edgedrive.dataset import generate_dataset_stage
+    from edgedrive.edge_eval import edge_eval_stage
+    from edgedrive.gates import study_gate_stage
+    from edgedrive.pil import pil_stage
+    from edgedrive.quantize import quantize_stage
+
+    stages = {"generate_dataset": generate_dataset_stage, "quantize": quantize_stage, "edge_eval": edge_eval_stage,
+              "pil": pil_stage, "gate": study_gate_stage}
+    if stage not in stages:
+        raise ConfigError(f"no seed stage {stage!r}: one of {', '.join(SEED_STAGES)}")
+    stages[stage](seed_config(cfg, seed))
+
+
+def _metrics(path: Path, seed: int, stage: str) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"seed {seed}: {path} not found (run the {stage} stage)")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise StageError(f"seed {seed}: {path} is not JSON ({exc})") from None
 
 
 def read_rows(cfg: Config) -> dict[int, dict[str, float]]:
-    """ppo.seed's row from generate_dataset's metrics and each extra seed's from its eval.json."""
-    sources = {cfg.ppo.seed: Path(cfg.paths.metrics) / "generate_dataset.json"}
-    sources.update({s: seed_dir(cfg, s) / "metrics" / EVAL_FILE for s in cfg.seeds.extra})
+    """Every seed's row: ppo.seed's from the main pipeline's metrics, each extra seed's from its own."""
+    dirs = {cfg.ppo.seed: (Path(cfg.paths.metrics), "")}
+    dirs.update({s: (seed_dir(cfg, s) / "metrics", f"_seed@{s}") for s in cfg.seeds.extra})
     rows = {}
-    for seed, path in sources.items():
-        if not path.is_file():
-            stage = "generate_dataset" if seed == cfg.ppo.seed else f"train_seed@{seed}"
-            raise FileNotFoundError(f"seed {seed}: {path} not found (run the {stage} stage)")
+    for seed, (metrics, suffix) in dirs.items():
+        read = {name: _metrics(metrics / f"{name}.json", seed, name + suffix) for name in ("generate_dataset", *SEED_STAGES[1:])}
         try:
-            episodes = json.loads(path.read_text())["episodes"]
-            rows[seed] = seed_row(episodes)
+            rows[seed] = seed_row(read["generate_dataset"]["episodes"]) | verdict_row(
+                read["edge_eval"], read["quantize"], read["pil"], read["gate"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise StageError(f"seed {seed}: {path} is not an evaluation record ({type(exc).__name__}: {exc})") from None
+            raise StageError(f"seed {seed}: the metrics in {metrics} are not this pipeline's ({type(exc).__name__}: {exc})") from None
     counts = {int(r["episodes"]) for r in rows.values()}
     if len(counts) != 1:
         raise StageError(f"the seeds were evaluated on different episode counts {sorted(counts)}: re-run them")

@@ -37,6 +37,8 @@ def stage_run(stage: str, cfg: Config, extra_tags: dict[str, str] | None = None)
     mlflow.set_tracking_uri(tracking_uri(cfg))
     mlflow.set_experiment(cfg.tracking.experiment)
     tags = {"stage": stage, "git_commit": git_commit(), "experiment_name": cfg.experiment_name}
+    if Path(cfg.paths.metrics).is_relative_to(cfg.paths.seeds):  # a seed-study run (edgedrive.seeds.seed_config)
+        tags["seed_study"] = str(cfg.ppo.seed)
     tags.update(extra_tags or {})
     with mlflow.start_run(run_name=stage, tags=tags) as run:
         params = {k: str(v) for k, v in flatten(cfg).items()}
