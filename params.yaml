@@ -107,6 +107,8 @@ dataset:
   seed: 1234
 quantize:
   calibration_frames: 512
+  calibration_episodes: 2
+  calibration_episode_frames: 512
   per_channel: true
   calibrate_method: Percentile
   seed: 0
@@ -117,7 +119,7 @@ quantize:
   max_float_layers: 4
   search_episodes: 4
   search_frames: 1024
-  search_seed: 4000000
+  drive_seed: 4000000
 edge:
   runtime: rootfs
   host: 127.0.0.1

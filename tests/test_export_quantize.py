@@ -206,7 +206,8 @@ def test_sizes_shrink_with_precision_and_are_reported(staged):
         assert 0 < sanity["fp16"][frames]["mean"] < 0.01 and 0 < sanity["int8"][frames]["mean"] < 0.1, sanity
     # the INT8 bundle on disk is the one the search measured
     assert sanity["int8"]["search"]["mean"] == pytest.approx(metrics["int8_search"]["rmse"], rel=1e-6)
-    assert metrics["calibration_frames"] == 64
+    # collect's 64 and up to 64 of the fp32 policy's own (its short smoke episode may give fewer)
+    assert 64 < metrics["calibration_frames"] <= 128 and metrics["calibration_episode_seeds"] == [4000000]
 
 
 @pytest.mark.parametrize("name", ["encoder.onnx", "actor.onnx"])
@@ -346,7 +347,7 @@ def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     """quantize.bias_correction: the int8 pipeline's action means carry no mean offset from the fp32
     ones on the calibration frames (in the pre-tanh output), and the correction is reported."""
     from edgedrive.export import run_bundle
-    from edgedrive.quantize import calibration_sample, layer_outputs, output_layer
+    from edgedrive.quantize import calibration_set, layer_outputs, output_layer
 
     cfg: Config = staged["cfg"]
     assert cfg.quantize.bias_correction
@@ -354,8 +355,9 @@ def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     correction = metrics["int8_output_bias_correction"]["actor.onnx"]
     assert len(correction) == 2 and all(np.isfinite(correction))
     frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
-    frames, nav = calibration_sample(frames, nav, cfg.quantize.calibration_frames, cfg.quantize.seed)
     root = onnx_root(staged)
+    calibration = calibration_set(cfg, root / "fp32", frames, nav)  # collect's frames and the policy's own
+    frames, nav = calibration.frames, calibration.nav
     layer = output_layer(onnx.load(str(root / "int8" / "actor.onnx")))
     assert layer in metrics["int8_float_nodes"]["actor.onnx"]
     outputs = {}

@@ -90,13 +90,13 @@ def test_greedy_keeps_everything_int8_when_within_budget():
 # ---- config ----------------------------------------------------------------------------------------
 
 
-def test_config_refuses_a_budget_over_the_gate_and_search_seeds_of_the_evaluation():
+def test_config_refuses_a_budget_over_the_gate_and_drive_seeds_of_the_evaluation():
     cfg = from_dict(compose_params(["experiment=smoke"]))
     over = dataclasses.replace(cfg, quantize=dataclasses.replace(cfg.quantize, rmse_budget=cfg.gates.int8_rmse_max * 1.01))
     with pytest.raises(ConfigError, match="rmse_budget"):
         validate(over)
-    overlap = dataclasses.replace(cfg, quantize=dataclasses.replace(cfg.quantize, search_seed=cfg.dataset.seed + 1))
-    with pytest.raises(ConfigError, match="search_seed"):
+    overlap = dataclasses.replace(cfg, quantize=dataclasses.replace(cfg.quantize, drive_seed=cfg.dataset.seed - 1))
+    with pytest.raises(ConfigError, match="drive_seed"):
         validate(overlap)
 
 
@@ -141,13 +141,13 @@ def exported(tmp_path_factory):
 
 def _search(cfg, root, budget: float, max_float: int):
     from edgedrive import shards
-    from edgedrive.quantize import FrameSet, Int8Builder, calibration_sample, search_frames, search_int8
+    from edgedrive.quantize import Int8Builder, calibration_set, search_frames, search_int8
 
     q = dataclasses.replace(cfg.quantize, rmse_budget=budget, max_float_layers=max_float)
     cfg = dataclasses.replace(cfg, quantize=q)
     fp32 = Path(cfg.paths.onnx) / "fp32"
     frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
-    calibration = FrameSet.of(fp32, *calibration_sample(frames, nav, q.calibration_frames, q.seed))
+    calibration = calibration_set(cfg, fp32, frames, nav)
     search = search_frames(cfg, fp32)
     work = root / f"work-{budget:.6f}-{max_float}"
     work.mkdir()
@@ -202,3 +202,15 @@ def test_quantize_stage_that_cannot_meet_its_budget_fails_and_writes_nothing(exp
     assert not (Path(cfg.paths.onnx) / "int8").exists() and not (Path(cfg.paths.onnx) / "fp16").exists()
     assert not (Path(cfg.paths.metrics) / "quantize.json").exists()
     assert json.loads((Path(cfg.paths.onnx) / "fp32" / "manifest.json").read_text())["precision"] == "fp32"
+
+
+@pytest.mark.parametrize(("n", "expected"), [(1024, 32), (96, 32), (86, 2), (31, 31), (37, 1), (1, 1)])
+def test_calibration_batches_are_of_one_size(n, expected):
+    from edgedrive.quantize import ArrayReader, equal_batch
+
+    assert equal_batch(n) == expected
+    reader = ArrayReader({"x": np.zeros((n, 3), np.float32)})
+    sizes = []
+    while (batch := reader.get_next()) is not None:
+        sizes.append(len(batch["x"]))
+    assert set(sizes) == {expected} and sum(sizes) == n

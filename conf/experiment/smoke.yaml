@@ -35,7 +35,9 @@ dataset:
   episodes: 3
 quantize:
   calibration_frames: 64
-  search_episodes: 1
+  calibration_episodes: 1
+  calibration_episode_frames: 64
+  search_episodes: 2
   search_frames: 64
 pil:
   episodes: 3  # gates.runs medians need 3 runs

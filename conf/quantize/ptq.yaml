@@ -1,8 +1,12 @@
-# INT8: static QDQ, per-channel weights, activation ranges calibrated on collect frames (never the
-# evaluation dataset). Which layers stay float is searched per trained model (edgedrive.mixed_precision):
+# INT8: static QDQ, per-channel weights, activation ranges calibrated on collect frames and on frames
+# of the fp32 policy's own driving (never the evaluation dataset's episodes). Which layers stay float is searched per trained model (edgedrive.mixed_precision):
 # the fewest that bring the action-mean RMSE against fp32 within rmse_budget on the search frames.
 # What was tried before the search, and on which models: docs/quantization-history.md.
 calibration_frames: 512
+# and 512 frames of 2 episodes the fp32 policy drives: collect's controller explores off-centre and
+# off-speed, the policy's own states (its failures included) are what INT8 must not clip
+calibration_episodes: 2
+calibration_episode_frames: 512
 per_channel: true
 calibrate_method: Percentile
 seed: 0
@@ -16,8 +20,9 @@ bias_correction: true
 # evaluation's RMSE has its own spread (per episode up to ±4 % of the mean on the default runs).
 rmse_budget: 0.004
 max_float_layers: 4
-# The fp32 bundle drives 4 episodes (about 5,000 frames on the default config, 10 s on the host); the
-# search measures every candidate on 1,024 of their frames.
+# The fp32 bundle drives 4 more episodes (about 5,000 frames on the default config); the search
+# measures every candidate on 1,024 of their frames.
 search_episodes: 4
 search_frames: 1024
-search_seed: 4000000
+# calibration episodes on seeds 4000000-4000001, search episodes on 4000002-4000005
+drive_seed: 4000000

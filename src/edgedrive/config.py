@@ -238,6 +238,10 @@ class QuantizeConfig:
 
     calibration_frames: int
     """Frames from collect (never the evaluation dataset) that calibrate INT8 activations."""
+    calibration_episodes: int
+    """Episodes the fp32 bundle drives whose frames calibrate INT8 activations too (0: collect's only)."""
+    calibration_episode_frames: int
+    """Frames, evenly spaced over those episodes, added to the calibration set."""
     per_channel: bool
     """Per-channel weight scales (QDQ)."""
     calibrate_method: str
@@ -258,8 +262,9 @@ class QuantizeConfig:
     """Episodes the fp32 bundle drives to give the search frames."""
     search_frames: int
     """Frames, evenly spaced over those episodes, that every candidate bundle is measured on."""
-    search_seed: int
-    """Episode k of the search drives seed search_seed + k: never one of the evaluation dataset's."""
+    drive_seed: int
+    """The calibration episodes drive seeds drive_seed, drive_seed + 1, ..., the search episodes the next
+    ones: never one of the evaluation dataset's."""
 
 
 @dataclass
@@ -438,6 +443,7 @@ def _positive(cfg: Config) -> dict[str, float]:
         "quantize.rmse_budget": cfg.quantize.rmse_budget,
         "quantize.search_episodes": cfg.quantize.search_episodes,
         "quantize.search_frames": cfg.quantize.search_frames,
+        "quantize.calibration_episode_frames": cfg.quantize.calibration_episode_frames,
         "edge.connect_timeout_s": cfg.edge.connect_timeout_s,
         "edge.reply_timeout_s": cfg.edge.reply_timeout_s,
         "edge.threads": cfg.edge.threads,
@@ -493,12 +499,14 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"quantize.rmse_budget ({q.rmse_budget}) must not exceed gates.int8_rmse_max ({cfg.gates.int8_rmse_max})")
     if q.max_float_layers < 0:
         raise ConfigError(f"quantize.max_float_layers must be >= 0, got {q.max_float_layers}")
+    if q.calibration_episodes < 0:
+        raise ConfigError(f"quantize.calibration_episodes must be >= 0, got {q.calibration_episodes}")
     evaluation = range(cfg.dataset.seed, cfg.dataset.seed + cfg.dataset.episodes)
-    search = range(q.search_seed, q.search_seed + q.search_episodes)
-    if set(evaluation) & set(search) or cfg.pil.seed in search:
+    driven = range(q.drive_seed, q.drive_seed + q.calibration_episodes + q.search_episodes)
+    if set(evaluation) & set(driven) or cfg.pil.seed in driven:
         raise ConfigError(
-            f"quantize.search_seed: the search episodes' seeds {search.start}..{search.stop - 1} overlap the evaluation "
-            f"dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): the search must not see them"
+            f"quantize.drive_seed: the calibration and search episodes' seeds {driven.start}..{driven.stop - 1} overlap "
+            f"the evaluation dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): quantize must not see them"
         )
     if cfg.edge.latency_frames < 0:
         raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")

@@ -71,11 +71,20 @@ def calibration_sample(frames: np.ndarray, nav: np.ndarray, count: int, seed: in
     return frames[index], nav[index].astype(np.float32)
 
 
+def equal_batch(n: int, largest: int = CALIBRATION_BATCH) -> int:
+    """The largest batch size <= ``largest`` that divides ``n``: onnxruntime's histogram calibrators
+    (Percentile, Entropy) stack the batches' outputs into one array, so every batch must be one size."""
+    if n <= 0:
+        raise ValueError(f"need at least one calibration row, got {n}")
+    return max(d for d in range(1, min(largest, n) + 1) if n % d == 0)
+
+
 class ArrayReader(CalibrationDataReader):
-    """Feeds named arrays to the calibrator in batches along the first axis."""
+    """Feeds named arrays to the calibrator in batches of one size along the first axis."""
 
     def __init__(self, arrays: dict[str, np.ndarray], batch: int = CALIBRATION_BATCH) -> None:
         n = len(next(iter(arrays.values())))
+        batch = equal_batch(n, batch)
         self._batches = iter(
             [{name: a[start : start + batch] for name, a in arrays.items()} for start in range(0, n, batch)]
         )
@@ -322,21 +331,47 @@ def bundle_bytes(directory: Path) -> int:
     return sum((directory / name).stat().st_size for name in bundle.FILES)
 
 
-def search_frames(cfg: Config, fp32: Path) -> FrameSet:
-    """The frames the mixed-precision search is measured on: the fp32 bundle drives
-    ``quantize.search_episodes`` episodes (seeds from ``quantize.search_seed``, which the config keeps
-    apart from the evaluation dataset's, σ = ``dataset.sigma``), then ``quantize.search_frames`` of
-    their frames, evenly spaced. What the policy sees when it drives, not collect's exploration."""
+def driven_frames(cfg: Config, fp32: Path, first_seed: int, episodes: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` frames (evenly spaced) and their nav features from ``episodes`` episodes the fp32 bundle
+    drives from seed ``first_seed`` on (σ = ``dataset.sigma``): what the policy sees when it drives."""
     from edgedrive.dataset import bundle_episodes
 
-    q = cfg.quantize
     pixels, nav = [], []
-    for _, episode in bundle_episodes(cfg.env, fp32, cfg.dataset.sigma, q.search_seed, q.search_episodes, keep_frames=True):
+    for _, episode in bundle_episodes(cfg.env, fp32, cfg.dataset.sigma, first_seed, episodes, keep_frames=True):
         pixels.append(episode.arrays["pixels"])
         nav.append(episode.arrays["nav"])
     frames, navs = np.concatenate(pixels), np.concatenate(nav)
-    pick = evenly_spaced(len(frames), q.search_frames)
-    return FrameSet.of(fp32, frames[pick], navs[pick])
+    pick = evenly_spaced(len(frames), count)
+    return frames[pick], navs[pick]
+
+
+def drive_seeds(q: QuantizeConfig) -> tuple[range, range]:
+    """The episode seeds of the policy's calibration episodes and of the search episodes: consecutive
+    from ``quantize.drive_seed``, which the config keeps apart from the evaluation's."""
+    calibration = range(q.drive_seed, q.drive_seed + q.calibration_episodes)
+    return calibration, range(calibration.stop, calibration.stop + q.search_episodes)
+
+
+def calibration_set(cfg: Config, fp32: Path, frames: np.ndarray, nav: np.ndarray) -> FrameSet:
+    """What INT8 is calibrated on: ``calibration_frames`` of collect's frames (its exploring controller
+    covers off-centre and off-speed states the policy seldom reaches) and ``calibration_episode_frames``
+    of the fp32 policy's own driving (the states it does reach, failures included: an untrained seed
+    drove to 3 m off the lane centre, beyond collect's 2.4 m, and a range calibrated on collect alone
+    clipped its nav features)."""
+    q = cfg.quantize
+    collect_frames, collect_nav = calibration_sample(frames, nav, q.calibration_frames, q.seed)
+    seeds, _ = drive_seeds(q)
+    if q.calibration_episodes:
+        driven, driven_nav = driven_frames(cfg, fp32, seeds.start, len(seeds), q.calibration_episode_frames)
+        collect_frames, collect_nav = np.concatenate([collect_frames, driven]), np.concatenate([collect_nav, driven_nav])
+    return FrameSet.of(fp32, collect_frames, collect_nav)
+
+
+def search_frames(cfg: Config, fp32: Path) -> FrameSet:
+    """The frames every candidate INT8 bundle is measured on: ``quantize.search_frames`` of the fp32
+    policy's driving in ``quantize.search_episodes`` episodes (seeds after the calibration episodes')."""
+    _, seeds = drive_seeds(cfg.quantize)
+    return FrameSet.of(fp32, *driven_frames(cfg, fp32, seeds.start, len(seeds), cfg.quantize.search_frames))
 
 
 def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig) -> dict:
@@ -374,11 +409,11 @@ def quantize_stage(cfg: Config) -> None:
             f"frames in {cfg.paths.frames} are {list(frames.shape[1:])}, the bundle {fp32} expects "
             f"{manifest['image_shape']}"
         )
-    calibration = FrameSet.of(fp32, *calibration_sample(frames, nav, q.calibration_frames, q.seed))
-    log.info("calibrating on %d frames from %s (seed %d)", len(calibration.frames), cfg.paths.frames, q.seed)
+    calibration = calibration_set(cfg, fp32, frames, nav)
     search = search_frames(cfg, fp32)
-    log.info("search frames: %d from %d fp32 episodes (seeds %d..%d)", len(search.frames), q.search_episodes,
-             q.search_seed, q.search_seed + q.search_episodes - 1)
+    calibration_seeds, search_seeds = drive_seeds(q)
+    log.info("calibrating on %d frames: collect's (seed %d) and the fp32 policy's in episodes %s; searching on %d "
+             "frames of episodes %s", len(calibration.frames), q.seed, calibration_seeds, len(search.frames), search_seeds)
 
     metrics_json = Path(cfg.paths.metrics) / "quantize.json"
     report_md = Path(cfg.paths.reports) / "quantize.md"
@@ -432,10 +467,10 @@ def quantize_stage(cfg: Config) -> None:
                 "steps": [{**asdict(s), **c} for s, c in zip(result.steps, found["costs"])],
                 "bundles_measured": len(result.tried) + len(found["contributions"]),
                 "search_frames": len(search.frames),
-                "search_episodes": q.search_episodes,
-                "search_seed": q.search_seed,
+                "search_episode_seeds": list(search_seeds),
             },
             "calibration_frames": len(calibration.frames),
+            "calibration_episode_seeds": list(calibration_seeds),
             "calibrate_method": q.calibrate_method,
             "per_channel": q.per_channel,
             "int8_float_nodes": kept_float,
