@@ -1,0 +1,244 @@
+"""The README's results, rendered from the files the pipeline wrote (``metrics/``, ``reports/``), so that
+no figure in the README is typed by hand.
+
+``python -m edgedrive.results`` prints the block; ``--write`` puts it into README.md between the
+markers; ``--check`` exits 1 when the README's block is not what the committed files render (a test runs
+it). The thesis's own figures (its Tables 5.3 to 5.7) are the constants below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+BEGIN = "<!-- results: rendered by `python -m edgedrive.results --write` from metrics/ and reports/; do not edit -->"
+END = "<!-- /results -->"
+
+THESIS = {
+    "size": {"encoder": ("52.6 MB", "26.8 MB", "13.45 MB"), "actor": ("988 KB", "456 KB", "233 KB")},
+    "rmse": {"fp16": "0.00764", "int8": "0.00860"},
+    "inference": {"fp32": "33.01 ms (GPU)", "fp16": "75.45 ms (Pi)", "int8": "36.85 ms (Pi)"},
+    "host": {"distance": "478.8 m avg, 7 of 10 reached 500 m", "reward": "1502.5", "latency": "33.01 ms",
+             "speed": "17.73 km/h"},
+    "pil": {"distance": "407.4 m (85.1 % of host)", "reward": "1236.97 (82.3 % of host)", "loop": "118.45 ms",
+            "comm": "81.6 ms", "speed": "12.92 km/h"},
+}
+PRECISIONS = ("fp32", "fp16", "int8")
+
+
+def _json(root: Path, rel: str) -> dict:
+    path = root / rel
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run the pipeline (bash scripts/dev repro) first")
+    return json.loads(path.read_text())
+
+
+def _text(root: Path, rel: str) -> str:
+    path = root / rel
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run the pipeline (bash scripts/dev repro) first")
+    return path.read_text().strip()
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB" if n >= 1e6 else f"{n / 1e3:.0f} KB"
+
+
+def training(root: Path) -> str:
+    collect, vae, ppo = (_json(root, f"metrics/{n}.json") for n in ("collect", "train_vae", "train_ppo"))
+    lines = [
+        "**Training** (`metrics/collect.json`, `metrics/train_vae.json`, `metrics/train_ppo.json`)",
+        "",
+        "| stage | what | time |",
+        "|---|---|---|",
+        f"| collect | {collect['frames']:,} frames, {collect['episodes']} episodes | {collect['seconds'] / 60:.1f} min |",
+        f"| train_vae | {vae['epochs']} epochs; validation squared error per pixel value {vae['val_mse_per_pixel']:.4f} | "
+        f"{vae['seconds'] / 60:.1f} min |",
+        f"| train_ppo | {ppo['frames']:,} frames, {ppo['episodes']:,} episodes, median {ppo['frames_per_s_median']:.0f} frames/s; "
+        f"kept iteration {ppo['selected_iteration']} ({ppo['selected_frames']:,} frames), finals "
+        f"{ppo['selected_final_completed']} of {ppo['final_episodes']} completed | {ppo['seconds'] / 60:.1f} min |",
+    ]
+    return "\n".join(lines)
+
+
+REPRODUCED = ("collect", "train_vae", "train_ppo", "export", "quantize")
+"""The stages whose cached outputs are byte-for-byte the same from any run of the same params and seed."""
+
+
+def outputs(root: Path) -> str:
+    """The content hashes ``dvc.lock`` records for the reproducible stages' cached outputs."""
+    import yaml
+
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    lines = ["**Outputs** (`dvc.lock`: what a fresh clone's `dvc repro` writes again, byte for byte)", "",
+             "| stage | output | md5 |", "|---|---|---|"]
+    for stage in REPRODUCED:
+        for out in lock[stage].get("outs", []):
+            if out.get("md5") and out["path"].startswith(("data/", "models/")):
+                lines.append(f"| {stage} | `{out['path']}` | `{out['md5']}` |")
+    return "\n".join(lines)
+
+
+def sizes(root: Path) -> str:
+    q = _json(root, "metrics/quantize.json")
+    size = q["size_bytes"]
+    lines = [
+        "**Table 5.3: model sizes** (`metrics/quantize.json`)",
+        "",
+        "| model | thesis fp32 | thesis fp16 | thesis int8 | ours fp32 | ours fp16 | ours int8 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for model in ("encoder", "actor"):
+        lines.append(f"| {model} | " + " | ".join(THESIS["size"][model]) + " | "
+                     + " | ".join(_mb(size[p][model]) for p in PRECISIONS) + " |")
+    return "\n".join(lines)
+
+
+def int8_search(root: Path) -> str:
+    q = _json(root, "metrics/quantize.json")
+    s = q["int8_search"]
+    kept = s["float_layers"]
+    fixed = s["fixed_float"]
+    layer = lambda k: f"`{k.split(':', 1)[1]}` ({k.split(':', 1)[0].removesuffix('.onnx')})"  # noqa: E731
+    chosen = ", ".join(layer(k) for k in kept) if kept else "none"
+    return "\n".join([
+        f"**INT8 mixed precision** (`metrics/quantize.json`, `reports/quantize.md`): budget {q['rmse_budget']:g} on "
+        f"{s['search_frames']:,} search frames; {len(s['layers'])} quantizable layers, {s['bundles_measured']} bundles "
+        f"measured. Kept float by the search: {chosen}; always float: {', '.join(layer(k) for k in fixed) or 'none'}. "
+        f"Search-frame RMSE {s['rmse']:.5f} (all INT8: {s['steps'][0]['rmse']:.5f}).",
+    ])
+
+
+def rmse(root: Path) -> str:
+    e = _json(root, "metrics/edge_eval.json")
+    label = e["label"]
+    lines = [
+        f"**Table 5.4: RMSE of the action means against the fp32 host means** (`metrics/edge_eval.json`, {label} edge)",
+        "",
+        f"| | thesis (Pi 4) | ours ({label}) | per episode | frames |",
+        "|---|---|---|---|---|",
+    ]
+    for p in ("fp16", "int8"):
+        r = e["precisions"][p]
+        per = r["rmse_per_episode"]
+        lines.append(f"| {p.upper()} | {THESIS['rmse'][p]} | {r['rmse_mean']:.5f} | {min(per):.5f}–{max(per):.5f} | "
+                     f"{r['frames']:,} |")
+    return "\n".join(lines)
+
+
+def inference(root: Path) -> str:
+    e = _json(root, "metrics/edge_eval.json")
+    label = e["label"]
+    lines = [
+        f"**Table 5.5: encoder + actor inference time per frame** (`metrics/edge_eval.json`; {label} = qemu-user "
+        "arm64 Cortex-A72 on this x86 host, not a Pi)",
+        "",
+        f"| | thesis | ours, {label} (median of timed passes) | ours, host |",
+        "|---|---|---|---|",
+    ]
+    for p in PRECISIONS:
+        r = e["precisions"][p]
+        lines.append(f"| {p.upper()} | {THESIS['inference'][p]} | {r['edge_ms_per_frame']['median']:.1f} ms | "
+                     f"{r['host_ms_per_frame']['median']:.2f} ms |")
+    return "\n".join(lines)
+
+
+def host_table(root: Path) -> str:
+    g = _json(root, "metrics/generate_dataset.json")
+    m = g["mean"]
+    n = len(g["episodes"])
+    lines = [
+        f"**Table 5.6: fp32 agent, {n} evaluation episodes, σ = 0.2 (host)** (`metrics/generate_dataset.json`)",
+        "",
+        "| | thesis (GPU) | ours (host CPU) |",
+        "|---|---|---|",
+        f"| distance | {THESIS['host']['distance']} | {m['distance_m']:.1f} m avg, {g['completed']} of {n} reached the end |",
+        f"| collisions | – | {g['collisions']} |",
+        f"| reward | {THESIS['host']['reward']} | {m['reward']:.1f} (per 0.2 s step in [0, 1]: not the thesis's scale) |",
+        f"| latency per action | {THESIS['host']['latency']} | {m['inference_ms']:.2f} ms (encoder + actor, onnxruntime fp32) |",
+        f"| speed | {THESIS['host']['speed']} | {m['speed_kmh']:.1f} km/h |",
+        f"| mean lane offset | – | {m['mean_abs_offset_m']:.3f} m |",
+    ]
+    return "\n".join(lines)
+
+
+def pil_table(root: Path) -> str:
+    p = _json(root, "metrics/pil.json")
+    m, lat = p["mean"], p["latency"]
+    n = len(p["episodes"])
+    label = "emulated" if p["emulated"] else p["runtime"]
+    completed = sum(int(e["completed"]) for e in p["episodes"])
+    lines = [
+        f"**Table 5.7: {p['precision'].upper()} agent in the PIL loop, {p['mode']}, {n} episodes** (`metrics/pil.json`, "
+        f"edge = {label})",
+        "",
+        f"| | thesis (Pi 4) | ours ({label}) |",
+        "|---|---|---|",
+        f"| distance | {THESIS['pil']['distance']} | {m['distance_m']:.1f} m ({100 * p['distance_ratio']:.2f} % of host); "
+        f"{completed} of {n} reached the end |",
+        f"| reward | {THESIS['pil']['reward']} | {m['reward']:.1f} ({100 * p['reward_ratio']:.2f} % of host) |",
+        f"| loop latency per step | {THESIS['pil']['loop']} | {lat['loop_ms_median']:.1f} ms median (edge compute "
+        f"{lat['edge_compute_ms_median']:.1f} ms) |",
+        f"| communication per step | {THESIS['pil']['comm']} | {lat['comm_ms_median']:.2f} ms median (round trip − edge compute) |",
+        f"| speed | {THESIS['pil']['speed']} | {m['speed_kmh']:.1f} km/h |",
+    ]
+    return "\n".join(lines)
+
+
+def gate(root: Path) -> str:
+    g = _json(root, "metrics/gate.json")
+    verdict = "**every gate passes**" if g["passed"] else "**a gate FAILS**"
+    return "\n".join([f"**Gates** (`metrics/gate.json`, `reports/gate.md`): {verdict}.", "", _text(root, "reports/gate.md")])
+
+
+def realtime(root: Path) -> str:
+    return "\n".join(["**Real-time PIL** (`reports/pil_realtime.md`)", "", _text(root, "reports/pil_realtime.md")])
+
+
+def seeds(root: Path) -> str:
+    return "\n".join(["**Three training seeds** (`dvc repro seeds/dvc.yaml`; `reports/seeds.md`, `metrics/seeds.json`)",
+                      "", _text(root, "reports/seeds.md")])
+
+
+SECTIONS = (training, outputs, sizes, int8_search, host_table, pil_table, rmse, inference, realtime, gate, seeds)
+
+
+def render(root: Path) -> str:
+    """The results block (markers included) from the files under ``root``."""
+    return "\n\n".join([BEGIN, *(section(root) for section in SECTIONS), END])
+
+
+def readme_block(readme: str) -> str:
+    """The README's results block, markers included; ValueError when the markers are missing."""
+    start, end = readme.find(BEGIN), readme.find(END)
+    if start < 0 or end < start:
+        raise ValueError("README.md has no results markers")
+    return readme[start : end + len(END)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("."))
+    action = parser.add_mutually_exclusive_group()
+    action.add_argument("--write", action="store_true", help="replace the README's results block")
+    action.add_argument("--check", action="store_true", help="exit 1 if the README's block is stale")
+    args = parser.parse_args(argv)
+    block = render(args.root)
+    readme_path = args.root / "README.md"
+    if args.write:
+        text = readme_path.read_text()
+        readme_path.write_text(text.replace(readme_block(text), block))
+    elif args.check:
+        if readme_block(readme_path.read_text()) != block:
+            print("README.md's results are not what metrics/ and reports/ render: run python -m edgedrive.results --write",
+                  file=sys.stderr)
+            return 1
+    else:
+        print(block)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
