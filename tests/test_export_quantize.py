@@ -297,8 +297,12 @@ def test_int8_bundle_keeps_float_exactly_the_reported_layers(staged):
             assert output_layer(model) in floats  # quantize.float_output_layer = [actor]
     assert search["fixed_float"] == [f"actor.onnx:{output_layer(onnx.load(str(onnx_root(staged) / 'int8' / 'actor.onnx')))}"]
     assert set(search["contributions"]) == {f"{l['model']}:{l['node']}" for l in search["layers"]} - set(search["fixed_float"])
+    # onnxruntime's qdq_loss_debug figures for every INT8 layer: weights and output, in dB
+    for key in search["contributions"]:
+        figures = search["sqnr_db"][key]
+        assert set(figures) == {"weight_sqnr_db", "output_sqnr_db"} and all(20 < v < 80 for v in figures.values()), (key, figures)
     report = (Path(cfg.paths.reports) / "quantize.md").read_text()
-    assert "Search path" in report and "contribution" in report
+    assert "Search path" in report and "contribution" in report and "SQNR" in report
 
 
 def _gemm_tanh(path: Path, weight: np.ndarray, bias: np.ndarray) -> None:

@@ -135,25 +135,29 @@ def greedy_float_layers(
     return SearchResult(chosen, rmse, rmse <= budget, steps, tried)
 
 
-def search_markdown(layers: list[Layer], contributions: dict[str, float], fixed: list[str], result: SearchResult,
-                    costs: list[dict], budget: float) -> str:
-    """The quantize report: every layer's cost and contribution, and the search path with each choice's
-    size and latency cost."""
+def search_markdown(layers: list[Layer], contributions: dict[str, float], sqnr: dict[str, dict[str, float]],
+                    fixed: list[str], result: SearchResult, costs: list[dict], budget: float) -> str:
+    """The quantize report: every layer's cost, local error and contribution, and the search path with
+    each choice's size and latency cost."""
     kept = set(result.float_layers) | set(fixed)
+    db = lambda v: "—" if v is None else f"{v:.1f}"  # noqa: E731
     lines = [
-        "### INT8 layers: cost and contribution to the action-mean error",
+        "### INT8 layers: cost, local error and contribution to the action-mean error",
         "",
-        "Contribution: action-mean RMSE against fp32 on the search frames with only that layer INT8.",
+        "Contribution: action-mean RMSE against fp32 on the search frames with only that layer INT8. "
+        "SQNR (onnxruntime's qdq_loss_debug, all-INT8 bundle): of the weights, and of the layer's output "
+        "against the float model's on the search frames.",
         "",
-        "| model | layer | op | multiply-adds | weights | contribution | in INT8 bundle |",
-        "|---|---|---|---|---|---|---|",
+        "| model | layer | op | multiply-adds | weights | weight SQNR (dB) | output SQNR (dB) | contribution | in INT8 bundle |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for layer in layers:
         c = contributions.get(layer.key)
+        s = sqnr.get(layer.key, {})
         where = "float (fixed)" if layer.key in fixed else "float (search)" if layer.key in kept else "int8"
         lines.append(
             f"| {layer.model.removesuffix('.onnx')} | `{layer.node}` | {layer.op} | {layer.macs:,} | {layer.weights:,} | "
-            f"{'—' if c is None else f'{c:.5f}'} | {where} |"
+            f"{db(s.get('weight_sqnr_db'))} | {db(s.get('output_sqnr_db'))} | {'—' if c is None else f'{c:.5f}'} | {where} |"
         )
     lines += [
         "",

@@ -249,10 +249,10 @@ class Int8Builder:
             self.layers += quantizable_layers(model, name)
             if name.removesuffix(".onnx") in q.float_output_layer:
                 self.fixed.append(f"{name}:{output_layer(model)}")
-        self.corrections: dict[str, list[float]] = {}
         self._built: dict[tuple, Path] = {}
 
-    def _nodes(self, name: str, keys: Iterable[str]) -> list[str]:
+    def nodes_of(self, name: str, keys: Iterable[str]) -> list[str]:
+        """The node names of model file ``name`` among layer ``keys`` (model:node), sorted."""
         return sorted(k.split(":", 1)[1] for k in keys if k.split(":", 1)[0] == name)
 
     def _model(self, name: str, exclude: list[str], only: list[str] | None, tag: str) -> Path:
@@ -277,8 +277,8 @@ class Int8Builder:
         """A directory with the INT8 encoder and actor, the fixed float layers and ``float_layers`` kept
         float, the actor's output bias corrected (the correction depends on the INT8 encoder too)."""
         keys = set(float_layers) | set(self.fixed)
-        encoder = self._model(bundle.ENCODER_FILE, self._nodes(bundle.ENCODER_FILE, keys), None, "int8")
-        actor = self._model(bundle.ACTOR_FILE, self._nodes(bundle.ACTOR_FILE, keys), None, "int8")
+        encoder = self._model(bundle.ENCODER_FILE, self.nodes_of(bundle.ENCODER_FILE, keys), None, "int8")
+        actor = self._model(bundle.ACTOR_FILE, self.nodes_of(bundle.ACTOR_FILE, keys), None, "int8")
         directory = self._directory({bundle.ENCODER_FILE: encoder, bundle.ACTOR_FILE: actor})
         marker = directory / ".bias-corrected"
         if self.q.bias_correction and not marker.exists():
@@ -374,6 +374,48 @@ def search_frames(cfg: Config, fp32: Path) -> FrameSet:
     return FrameSet.of(fp32, *driven_frames(cfg, fp32, seeds.start, len(seeds), cfg.quantize.search_frames))
 
 
+ACTIVATIONS = ("Relu", "Clip", "Tanh", "Sigmoid")
+
+
+def layer_sqnr(builder: Int8Builder, frames: FrameSet) -> dict[str, dict[str, float]]:
+    """Per layer of the all-INT8 bundle, onnxruntime's own quantization-debugging figures
+    (``qdq_loss_debug``): the signal-to-quantization-noise ratio (dB) of its weights, and of its output
+    against the float model's on ``frames`` (the actor fed the fp32 latents, so each model's own error).
+    Local figures: what a layer's error does to the action means is its contribution, measured apart."""
+    from onnxruntime.quantization import qdq_loss_debug as debug
+
+    int8 = builder.bundle(frozenset())
+    inputs = {
+        bundle.ENCODER_FILE: {bundle.ENCODER_INPUT: frames.frames},
+        bundle.ACTOR_FILE: {bundle.ACTOR_INPUTS[0]: frames.latent32, bundle.ACTOR_INPUTS[1]: frames.nav},
+    }
+    out: dict[str, dict[str, float]] = {}
+    for name in bundle.FILES:
+        weights = debug.compute_weight_error(debug.create_weight_matching(str(builder.pre[name]), str(int8 / name)))
+        activations = {}
+        for tag, model in (("float", builder.pre[name]), ("int8", int8 / name)):
+            augmented = builder.work / "debug" / f"{tag}-{name}"
+            augmented.parent.mkdir(parents=True, exist_ok=True)
+            debug.modify_model_output_intermediate_tensors(str(model), str(augmented))
+            activations[tag] = debug.collect_activations(str(augmented), ArrayReader(inputs[name]))
+        errors = debug.compute_activation_error(debug.create_activation_matching(activations["int8"], activations["float"]))
+        nodes = onnx.load(str(builder.pre[name])).graph.node
+        by_name = {n.name: n for n in nodes}
+        consumer = {i: n for n in nodes for i in n.input}
+        for layer in (l for l in builder.layers if l.model == name):
+            node = by_name[layer.node]
+            figures = {}
+            if node.input[1] in weights:
+                figures["weight_sqnr_db"] = float(weights[node.input[1]])
+            output = node.output[0]
+            if output not in errors and output in consumer and consumer[output].op_type in ACTIVATIONS:
+                output = consumer[output].output[0]  # a Conv's ReLU: the QDQ pair sits after it
+            if "xmodel_err" in errors.get(output, {}):
+                figures["output_sqnr_db"] = float(errors[output]["xmodel_err"])
+            out[layer.key] = figures
+    return out
+
+
 def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig) -> dict:
     """Contributions, the greedy search and each step's costs; the chosen bundle's directory."""
     layers = [layer for layer in builder.layers if layer.key not in builder.fixed]
@@ -390,7 +432,8 @@ def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig) -> di
             "host_ms_per_frame": host_ms_per_frame(directory, frames),
         })
     chosen = builder.bundle(frozenset(result.float_layers))
-    return {"result": result, "contributions": contributions, "costs": costs, "directory": chosen}
+    return {"result": result, "contributions": contributions, "costs": costs, "directory": chosen,
+            "sqnr": layer_sqnr(builder, frames)}
 
 
 def quantize_stage(cfg: Config) -> None:
@@ -451,7 +494,7 @@ def quantize_stage(cfg: Config) -> None:
             p: {name.removesuffix(".onnx"): m["files"][name]["bytes"] for name in bundle.FILES}
             for p, m in manifests.items()
         }
-        kept_float = {name: builder._nodes(name, [*builder.fixed, *result.float_layers]) for name in bundle.FILES}
+        kept_float = {name: builder.nodes_of(name, [*builder.fixed, *result.float_layers]) for name in bundle.FILES}
         metrics = {
             "size_bytes": sizes,
             "rmse_vs_fp32_host": sanity,
@@ -464,6 +507,7 @@ def quantize_stage(cfg: Config) -> None:
                 "float_layers": result.float_layers,
                 "layers": [asdict(layer) for layer in builder.layers],
                 "contributions": found["contributions"],
+                "sqnr_db": found["sqnr"],
                 "steps": [{**asdict(s), **c} for s, c in zip(result.steps, found["costs"])],
                 "bundles_measured": len(result.tried) + len(found["contributions"]),
                 "search_frames": len(search.frames),
@@ -480,7 +524,7 @@ def quantize_stage(cfg: Config) -> None:
         }
         atomic.write_json(metrics_json, metrics)
         atomic.write_text(report_md, size_table(sizes) + "\n" + search_markdown(
-            builder.layers, found["contributions"], builder.fixed, result, found["costs"], q.rmse_budget))
+            builder.layers, found["contributions"], found["sqnr"], builder.fixed, result, found["costs"], q.rmse_budget))
         mlflow.log_metrics(
             {f"size_bytes_{model}_{p}": float(b) for p, per in sizes.items() for model, b in per.items()}
             | {f"host_rmse_{what}_{p}_{frames_}": v for p, per in sanity.items() for frames_, d in per.items() for what, v in d.items()}
