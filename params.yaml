@@ -116,7 +116,7 @@ quantize:
   - actor
   bias_correction: true
   rmse_budget: 0.004
-  max_float_layers: 4
+  max_float_layers: 6
   search_episodes: 4
   search_frames: 1024
   drive_seed: 4000000

@@ -19,7 +19,10 @@ bias_correction: true
 # 0.8 x gates.int8_rmse_max (0.005): the search frames are not the evaluation dataset, and the
 # evaluation's RMSE has its own spread (per episode up to ±4 % of the mean on the default runs).
 rmse_budget: 0.004
-max_float_layers: 4
+# A guard on size, not on quality: the actor's four inner layers and two of the encoder's. The actor is
+# 1.6 % of the bundle's multiply-adds (0.23 M of 14.1 M), so keeping all of it float costs little; the
+# default policy trained on this machine needed five float layers (docs/quantization-history.md).
+max_float_layers: 6
 # The fp32 bundle drives 4 more episodes (about 5,000 frames on the default config); the search
 # measures every candidate on 1,024 of their frames.
 search_episodes: 4
