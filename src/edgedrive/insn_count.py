@@ -1,0 +1,309 @@
+"""Guest instruction counts under qemu: what an inference costs on the emulated Pi, independent of the
+host's load.
+
+The emulated Pi's wall time measures how fast this x86 host translates arm64 code, and moves with the
+host's load. The number of arm64 instructions an inference executes does not: qemu's TCG plugin
+(:file:`insn_plugin.c`, built here with gcc and cached like the root filesystem) counts them between
+markers that the guest program sets (:func:`marker`, a no-op ``lseek`` on fd -1).
+
+Why a second qemu: binfmt_misc runs the emulated Pi with Debian's ``qemu-user-static``, which has no
+plugin support. Debian bookworm's dynamic ``qemu-user`` (7.2) has it (Debian's qemu from 9.1 on is
+static-only, without plugins: hence bookworm's 7.2). The dynamic qemu is an x86 program with shared
+libraries, so it cannot run inside the arm64 chroot; it runs outside with ``-L <prefix>``, where the
+prefix is the root filesystem seen through symlinks plus the Pi 4's ``/proc/cpuinfo`` (onnxruntime's
+CPU detection crashes on the host's x86 one). Guest paths that do not exist under the prefix fall
+through to the host's, so the guest reads the checkout's sources and the bundles where they are.
+
+What moves a count: the process's environment and argv (the guest's stack layout and the libc's
+start-up), and threads (qemu 7.2's inline counter is shared by all vCPUs). :func:`count` runs the
+guest with a fixed, minimal environment; count with one onnxruntime thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PLUGIN_SOURCE = Path(__file__).with_name("insn_plugin.c")
+CFLAGS = ("-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wextra", "-Werror")
+QEMU = "qemu-aarch64"  # Debian bookworm's qemu-user: dynamic, with -plugin
+MARK = 0x4544474500000000  # the plugin's EDGEDRIVE_MARK
+MAX_TAGS = 256
+AARCH64_LSEEK = 62
+
+
+class CountError(RuntimeError):
+    """The instruction counter cannot be built or run, or its output is not a valid count."""
+
+
+def marker(tag: int, end: bool) -> int:
+    """The lseek offset that opens (end=False) or closes region ``tag`` in the plugin."""
+    if not 0 <= tag < MAX_TAGS:
+        raise ValueError(f"tag must be in [0, {MAX_TAGS}), got {tag}")
+    return MARK | (tag << 1) | int(end)
+
+
+def mark(tag: int, end: bool) -> None:
+    """Set a marker from the running (guest) program: lseek(-1, marker, SEEK_SET), which fails with
+    EBADF and does nothing else. Outside the counter it costs one failed system call."""
+    try:
+        os.lseek(-1, marker(tag, end), os.SEEK_SET)
+    except OSError:
+        pass
+
+
+@dataclass(frozen=True)
+class Counts:
+    """One counted process: the instructions of every closed region, by tag, in order; the total."""
+
+    regions: dict[int, list[int]] = field(default_factory=dict)
+    total: int = 0
+
+
+def parse_counts(text: str) -> Counts:
+    """The plugin's output file: lines "tag count", then "total count"; an "error ..." line or a
+    malformed one raises CountError."""
+    regions: dict[int, list[int]] = {}
+    total = None
+    for number, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "error":
+            raise CountError(f"the instruction counter reported: {' '.join(parts[1:])}")
+        if len(parts) != 2 or not parts[1].isdigit():
+            raise CountError(f"line {number} of the counter's output is not 'tag count': {line!r}")
+        if parts[0] == "total":
+            total = int(parts[1])
+        elif parts[0].isdigit():
+            regions.setdefault(int(parts[0]), []).append(int(parts[1]))
+        else:
+            raise CountError(f"line {number} of the counter's output has an unknown tag: {line!r}")
+    if total is None:
+        raise CountError("the counter's output has no total: the guest did not exit normally")
+    return Counts(regions, total)
+
+
+def plugin_key(source: bytes, compiler: str) -> str:
+    """The plugin's cache key: its source, the flags and the compiler's version."""
+    h = hashlib.sha256()
+    for part in (source, " ".join(CFLAGS).encode(), compiler.encode()):
+        h.update(len(part).to_bytes(8, "little"))
+        h.update(part)
+    return h.hexdigest()[:16]
+
+
+def build_plugin(cache: Path, source: Path = PLUGIN_SOURCE) -> Path:
+    """The plugin's shared object, built with gcc into ``cache/qemu-insn-plugin-<key>/`` unless it is
+    there already (written to a temporary name, then renamed: a half-written .so is never used)."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        raise CountError("gcc not found: the instruction counter's qemu plugin is built with it "
+                         "(scripts/dev installs it)")
+    version = subprocess.run([gcc, "--version"], capture_output=True, text=True, check=True).stdout
+    out_dir = Path(cache) / f"qemu-insn-plugin-{plugin_key(source.read_bytes(), version.splitlines()[0])}"
+    so = out_dir / "libinsncount.so"
+    if so.is_file():
+        return so
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / f".libinsncount.{os.getpid()}.so"
+    done = subprocess.run([gcc, *CFLAGS, "-o", str(tmp), str(source)], capture_output=True, text=True)
+    if done.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        raise CountError(f"building the qemu plugin failed:\n{done.stderr.strip()}")
+    os.replace(tmp, so)
+    return so
+
+
+def check_qemu(qemu: str = QEMU) -> str:
+    """The dynamic qemu-aarch64's path, checked to accept -plugin (qemu-user-static does not)."""
+    path = shutil.which(qemu)
+    if path is None:
+        raise CountError(f"{qemu} not found: install Debian bookworm's qemu-user (7.2; scripts/dev does); "
+                         "qemu-user-static cannot load plugins")
+    help_text = subprocess.run([path, "-h"], capture_output=True, text=True).stdout
+    if "-plugin" not in help_text:
+        raise CountError(f"{path} does not accept -plugin (a static build?): the counter needs Debian "
+                         "bookworm's dynamic qemu-user 7.2")
+    return path
+
+
+def guest_prefix(rootfs: Path, cpuinfo: Path, cache: Path) -> Path:
+    """A directory for qemu's ``-L``: every top-level entry of ``rootfs`` as a symlink, except
+    ``proc``, which holds only the Pi 4's ``cpuinfo`` (``cpuinfo`` is a host path)."""
+    rootfs = Path(rootfs).resolve()
+    key = hashlib.sha256(str(rootfs).encode() + Path(cpuinfo).read_bytes()).hexdigest()[:16]
+    prefix = Path(cache) / f"qemu-prefix-{key}"
+    if (prefix / ".complete").is_file():
+        return prefix
+    tmp = Path(tempfile.mkdtemp(prefix=f".{prefix.name}.", dir=cache))
+    for entry in sorted(rootfs.iterdir()):
+        if entry.name not in ("proc", ".complete"):
+            (tmp / entry.name).symlink_to(entry)
+    (tmp / "proc").mkdir()
+    shutil.copyfile(cpuinfo, tmp / "proc" / "cpuinfo")
+    (tmp / ".complete").touch()
+    try:
+        tmp.rename(prefix)
+    except OSError:  # another process made it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return prefix
+
+
+def guest_file(rootfs: Path, guest_path: str, max_links: int = 40) -> Path:
+    """The host path of ``guest_path`` inside ``rootfs``, following symlinks as the guest would (an
+    absolute link target is inside the root filesystem, not the host's)."""
+    rootfs = Path(rootfs)
+    parts = [p for p in guest_path.split("/") if p]
+    resolved: list[str] = []
+    links = 0
+    while parts:
+        part = parts.pop(0)
+        if part == ".":
+            continue
+        if part == "..":
+            if resolved:
+                resolved.pop()
+            continue
+        host = rootfs.joinpath(*resolved, part)
+        if host.is_symlink():
+            links += 1
+            if links > max_links:
+                raise CountError(f"too many symlinks resolving {guest_path} in {rootfs}")
+            target = os.readlink(host)
+            if target.startswith("/"):
+                resolved = []
+            parts = [p for p in target.split("/") if p] + parts
+            continue
+        resolved.append(part)
+    path = rootfs.joinpath(*resolved)
+    if not path.exists():
+        raise CountError(f"{guest_path} not found in the root filesystem {rootfs}")
+    return path
+
+
+def count(prefix: Path, rootfs: Path, plugin: Path, argv: Sequence[str], env: Mapping[str, str], cpu: str = "cortex-a72",
+          qemu: str = QEMU, timeout: float = 1800.0, cwd: Path | None = None) -> Counts:
+    """Run the guest program ``argv`` (argv[0] a guest path) under the dynamic qemu with the plugin, in
+    exactly the environment ``env``, and return its counts. A non-zero exit raises CountError."""
+    qemu_path = check_qemu(qemu)
+    program = guest_file(rootfs, argv[0])
+    with tempfile.TemporaryDirectory(prefix="edgedrive-count-") as tmp:
+        out = Path(tmp) / "counts.txt"
+        cmd = [qemu_path, "-L", str(prefix), "-cpu", cpu, "-plugin", f"{plugin},out={out}", "-0", argv[0],
+               str(program), *argv[1:]]
+        try:
+            done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout,
+                                  cwd=cwd or tmp)
+        except subprocess.TimeoutExpired:
+            raise CountError(f"the counted guest program did not finish in {timeout:.0f} s: {list(argv)}") from None
+        if done.returncode != 0:
+            raise CountError(f"the counted guest program exited with {done.returncode}: {list(argv)}\n"
+                             f"{done.stderr.strip()[-2000:]}")
+        if not out.is_file():
+            raise CountError(f"the qemu plugin wrote no counts (was it loaded?): {done.stderr.strip()[-2000:]}")
+        return parse_counts(out.read_text())
+
+
+# ---------------------------------------------------------------------------------------------
+# Counting a bundle: the encoder's and the actor's instructions per frame
+
+GUEST_ENV_BASE = {"PATH": "/opt/edge-venv/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8",
+                  "PYTHONHASHSEED": "0", "PYTHONDONTWRITEBYTECODE": "1"}
+REGIONS = {"encoder": 0, "actor": 1}  # insn_guest.py's tags
+
+
+def guest_env(src: Path) -> dict[str, str]:
+    """The fixed environment a counted guest runs in: the checkout's ``src`` on PYTHONPATH and nothing
+    of the host's (its size and content move the guest's stack, and with it the count)."""
+    return {**GUEST_ENV_BASE, "PYTHONPATH": str(Path(src).resolve())}
+
+
+def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:
+    """Per region: the median over every frame of every process, min and max, each process's median,
+    and the spread of those medians ((max - min) / min)."""
+    out = {}
+    for name, tag in REGIONS.items():
+        per_process = [sorted(run.regions.get(tag, [])) for run in runs]
+        if not all(per_process):
+            raise CountError(f"a counted process recorded no {name} region")
+        everything = sorted(c for counts in per_process for c in counts)
+        medians = [float(_median(counts)) for counts in per_process]
+        out[name] = {"median": float(_median(everything)), "min": float(everything[0]),
+                     "max": float(everything[-1]), "process_medians": medians,
+                     "spread": (max(medians) - min(medians)) / min(medians)}
+    return out
+
+
+def _median(values: Sequence[int]) -> float:
+    values = sorted(values)
+    mid = len(values) // 2
+    return float(values[mid]) if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
+
+
+def count_bundle(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, inputs: Path, src: Path,
+                 frames: int = 20, processes: int = 3) -> dict[str, dict[str, float]]:
+    """Instructions per frame of a bundle's encoder and actor on the emulated Pi: ``processes`` guest
+    processes, ``frames`` counted frames each (after insn_guest.py's ten warm-up frames)."""
+    from edgedrive.bundle import verify_bundle
+
+    verify_bundle(bundle)
+    argv = ["/opt/edge-venv/bin/python", str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
+            str(Path(bundle).resolve() / "encoder.onnx"), str(Path(bundle).resolve() / "actor.onnx"),
+            str(Path(inputs).resolve()), str(frames)]
+    return summarize([count(prefix, rootfs, plugin, argv, guest_env(src)) for _ in range(processes)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m edgedrive.insn_count --bundle DIR [--bundle DIR ...]``: count each bundle's encoder
+    and actor per frame on the emulated Pi and print (and with --json write) the figures."""
+    import argparse
+    import json
+
+    import numpy as np
+
+    from edgedrive.compose import compose_params
+    from edgedrive.config import from_dict
+    from edgedrive.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
+    from edgedrive.shards import read_manifest
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--bundle", action="append", required=True, type=Path)
+    parser.add_argument("--frames-dir", type=Path, default=Path("data/frames"),
+                        help="collect's shards: the first shard's frames and nav are the inputs")
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--processes", type=int, default=3)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    src = Path(__file__).resolve().parents[1]
+    pi = EmulatedPi(from_dict(compose_params()).edge, src)
+    rootfs = pi.ensure()
+    cache = cache_root()
+    prefix = guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache)
+    plugin = build_plugin(cache)
+    first = read_manifest(args.frames_dir)["shards"][0]["file"]
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="edgedrive-count-in-") as tmp:
+        with np.load(args.frames_dir / first) as shard:
+            pick = np.linspace(0, len(shard["frames"]) - 1, args.frames).astype(int)
+            np.savez(Path(tmp) / "in.npz", pixels=shard["frames"][pick], nav=shard["nav"][pick])
+        for bundle in args.bundle:
+            results[str(bundle)] = count_bundle(prefix, rootfs, plugin, bundle, Path(tmp) / "in.npz", src,
+                                                args.frames, args.processes)
+            for name, s in results[str(bundle)].items():
+                print(f"{bundle} {name}: median {s['median']:,.0f} guest instructions per frame "
+                      f"(min {s['min']:,.0f}, max {s['max']:,.0f}; spread across {args.processes} processes "
+                      f"{100 * s['spread']:.3f} %)")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
