@@ -8,3 +8,39 @@ from edgedrive.results import main
 
 def test_readme_results_are_rendered_from_the_committed_files():
     assert main(["--root", str(ROOT), "--check"]) == 0
+
+
+def test_stale_inputs_names_the_changed_files(tmp_path):
+    import hashlib
+
+    from edgedrive.results import seeds, stale_inputs
+
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics" / "gate.json").write_text('{"passed": true}')
+    (tmp_path / "metrics" / "pil.json").write_text("{}")
+    (tmp_path / "reports").mkdir()
+    (tmp_path / "reports" / "seeds.md").write_text("| seed | gates |\n|---|---|\n| 0 | 5/5 |")
+    md5 = hashlib.md5(b'{"passed": true}').hexdigest()
+    (tmp_path / "seeds").mkdir()
+    lock = tmp_path / "seeds" / "dvc.lock"
+    lock.write_text(f"""schema: '2.0'
+stages:
+  seeds_table:
+    deps:
+    - path: metrics/gate.json
+      md5: {md5}
+    - path: metrics/pil.json
+      md5: 0123
+    - path: seeds/runs
+      md5: 5ee2.dir
+""")
+    assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == ["metrics/pil.json"]
+    assert "Not run on the models above" in seeds(tmp_path) and "`metrics/pil.json`" in seeds(tmp_path)
+    (tmp_path / "metrics" / "pil.json").unlink()
+    assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == ["metrics/pil.json"]  # missing
+    lock.write_text(lock.read_text().replace("""    - path: metrics/pil.json
+      md5: 0123
+""", ""))
+    assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == []
+    assert seeds(tmp_path).endswith("| 0 | 5/5 |")
+    assert stale_inputs(tmp_path, "seeds/dvc.lock", "other") == ["seeds/dvc.lock has no stage other"]

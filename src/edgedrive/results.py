@@ -9,9 +9,12 @@ it). The thesis's own figures (its Tables 5.3 to 5.7) are the constants below.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
+
+import yaml
 
 BEGIN = "<!-- results: rendered by `python -m edgedrive.results --write` from metrics/ and reports/; do not edit -->"
 END = "<!-- /results -->"
@@ -197,9 +200,31 @@ def realtime(root: Path) -> str:
     return "\n".join(["**Real-time PIL** (`reports/pil_realtime.md`)", "", _text(root, "reports/pil_realtime.md")])
 
 
+def stale_inputs(root: Path, lock: str, stage: str) -> list[str]:
+    """The file dependencies of ``stage`` in the DVC lock file ``lock`` whose md5 is not that of the file
+    under ``root`` now (or that are missing): what DVC would call changed. Directories are skipped."""
+    entry = (yaml.safe_load((root / lock).read_text()) or {}).get("stages", {}).get(stage)
+    if entry is None:
+        return [f"{lock} has no stage {stage}"]
+    stale = []
+    for dep in entry.get("deps", []):
+        if str(dep.get("md5", "")).endswith(".dir"):
+            continue
+        path = root / dep["path"]
+        if not path.is_file() or hashlib.md5(path.read_bytes()).hexdigest() != dep.get("md5"):
+            stale.append(dep["path"])
+    return stale
+
+
 def seeds(root: Path) -> str:
-    return "\n".join(["**Three training seeds** (`dvc repro seeds/dvc.yaml`; `reports/seeds.md`, `metrics/seeds.json`)",
-                      "", _text(root, "reports/seeds.md")])
+    head = "**Three training seeds** (`dvc repro seeds/dvc.yaml`; `reports/seeds.md`, `metrics/seeds.json`)"
+    stale = stale_inputs(root, "seeds/dvc.lock", "seeds_table")
+    if stale:
+        return "\n".join([head, "", "Not run on the models above: the committed seed table was made from other "
+                           f"results of the main pipeline ({', '.join(f'`{p}`' for p in stale)} changed since), "
+                           "so it is not shown here; `dvc repro seeds/dvc.yaml` makes it. Earlier tables are in "
+                           "`docs/`."])
+    return "\n".join([head, "", _text(root, "reports/seeds.md")])
 
 
 SECTIONS = (training, outputs, sizes, int8_search, host_table, pil_table, rmse, inference, realtime, gate, seeds)
