@@ -17,6 +17,9 @@ through to the host's, so the guest reads the checkout's sources and the bundles
 What moves a count: the process's environment and argv (the guest's stack layout and the libc's
 start-up), and threads (qemu 7.2's inline counter is shared by all vCPUs). :func:`count` runs the
 guest with a fixed, minimal environment; count with one onnxruntime thread.
+
+The guest imports this module for :func:`mark`, so it imports only the standard library at the top;
+what the host side needs beyond that is imported where it is used.
 """
 
 from __future__ import annotations
