@@ -3,9 +3,13 @@
   * protocol overhead: serialise + loopback round trip of one 80x160x3 frame against an edge server with a
     trivial model on the host (target ≤ 1 ms per step);
   * for each precision's bundle (``paths.onnx``, from ``dvc repro``): encoder + actor latency per frame on
-    the emulated Pi and on the host, and the emulated INT8/FP32 and FP16/FP32 ratios.
+    the emulated Pi and on the host, and the emulated INT8/FP32 and FP16/FP32 ratios;
+  * the instruction counter (:mod:`edgedrive.insn_count`) on the INT8 bundle: guest instructions per frame
+    of the encoder and the actor, their spread across processes, and the counter's overhead (counted
+    against uncounted guest processes, alternated, as a ratio of median wall times).
 
-    python -m edgedrive.bench_edge [--steps 500] [--frames 20] [--params params.yaml] [--no-bundles]
+    python -m edgedrive.bench_edge [--steps 500] [--frames 20] [--count-processes 3] [--params params.yaml]
+                                   [--no-bundles]
 
 Logged to MLflow as run ``bench_edge``. Emulated figures are labelled emulated: they are not Pi timings.
 """
@@ -78,10 +82,33 @@ def bundle_latencies(cfg: Config, frames: int) -> dict[str, float]:
     return out
 
 
+def counting(cfg: Config, frames: int, processes: int) -> dict[str, float]:
+    """The instruction counter on the INT8 bundle: counts per frame, spread, overhead (see insn_count)."""
+    from edgedrive import insn_count
+    from edgedrive.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
+    from edgedrive.shards import load_frames
+
+    src = Path(insn_count.__file__).resolve().parents[1]
+    rootfs = EmulatedPi(cfg.edge, src).ensure()
+    cache = cache_root()
+    prefix = insn_count.guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache)
+    plugin = insn_count.build_plugin(cache)
+    pixels, nav = load_frames(cfg.paths.frames, with_nav=True)
+    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    with tempfile.TemporaryDirectory(prefix="bench-edge-count-") as tmp:
+        inputs = Path(tmp) / "in.npz"
+        np.savez(inputs, pixels=pixels[pick], nav=nav[pick])
+        figures = insn_count.counting_overhead(prefix, rootfs, plugin, Path(cfg.paths.onnx) / "int8", inputs, src,
+                                               frames, processes)
+    return {f"count/int8_{key}": float(value) for key, value in figures.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m edgedrive.bench_edge", description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=500, help="round trips for the protocol overhead")
     parser.add_argument("--frames", type=int, default=20, help="frames per timed pass for each bundle")
+    parser.add_argument("--count-processes", type=int, default=3,
+                        help="counted (and as many uncounted) guest processes for the instruction counter; 0: skip")
     parser.add_argument("--params", default="params.yaml")
     parser.add_argument("--no-bundles", action="store_true", help="only the protocol overhead")
     args = parser.parse_args(argv)
@@ -93,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: bundles missing for {missing} in {cfg.paths.onnx}: run `dvc repro quantize` first", file=sys.stderr)
             return 1
         figures.update(bundle_latencies(cfg, args.frames))
+        if args.count_processes > 0:
+            figures.update(counting(cfg, args.frames, args.count_processes))
     width = max(len(k) for k in figures)
     print(f"{'figure':<{width}}  value")
     for key, value in figures.items():
@@ -100,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     overhead = figures["protocol/loop_ms_median"]
     print(f"protocol overhead per step (host loopback): {overhead:.3f} ms, target <= {TARGET_PROTOCOL_MS} ms: "
           f"{'met' if overhead <= TARGET_PROTOCOL_MS else 'NOT met'}")
-    print("(emulated = qemu-user Cortex-A72 on this host: not Raspberry Pi timings)")
+    print("(emulated = qemu-user Cortex-A72 on this host: not Raspberry Pi timings; count/ = arm64 guest "
+          "instructions under qemu, which the host's load does not move)")
     import mlflow
 
     from edgedrive.tracking import tracking_uri

@@ -29,6 +29,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,27 +192,41 @@ def guest_file(rootfs: Path, guest_path: str, max_links: int = 40) -> Path:
     return path
 
 
-def count(prefix: Path, rootfs: Path, plugin: Path, argv: Sequence[str], env: Mapping[str, str], cpu: str = "cortex-a72",
-          qemu: str = QEMU, timeout: float = 1800.0, cwd: Path | None = None) -> Counts:
-    """Run the guest program ``argv`` (argv[0] a guest path) under the dynamic qemu with the plugin, in
-    exactly the environment ``env``, and return its counts. A non-zero exit raises CountError."""
+def run_guest(prefix: Path, rootfs: Path, plugin: Path | None, argv: Sequence[str], env: Mapping[str, str],
+              cpu: str = "cortex-a72", qemu: str = QEMU, timeout: float = 1800.0,
+              cwd: Path | None = None) -> tuple[Counts | None, float]:
+    """Run the guest program ``argv`` (argv[0] a guest path) under the dynamic qemu, in exactly the
+    environment ``env``, with the plugin (or without it: ``plugin=None``, for the counting overhead);
+    return its counts (None without the plugin) and the process's wall seconds. A non-zero exit, a
+    plugin that wrote nothing or a timeout raises CountError."""
     qemu_path = check_qemu(qemu)
     program = guest_file(rootfs, argv[0])
     with tempfile.TemporaryDirectory(prefix="edgedrive-count-") as tmp:
         out = Path(tmp) / "counts.txt"
-        cmd = [qemu_path, "-L", str(prefix), "-cpu", cpu, "-plugin", f"{plugin},out={out}", "-0", argv[0],
-               str(program), *argv[1:]]
+        plugin_args = ["-plugin", f"{plugin},out={out}"] if plugin is not None else []
+        cmd = [qemu_path, "-L", str(prefix), "-cpu", cpu, *plugin_args, "-0", argv[0], str(program), *argv[1:]]
+        start = time.perf_counter()
         try:
             done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout,
                                   cwd=cwd or tmp)
         except subprocess.TimeoutExpired:
             raise CountError(f"the counted guest program did not finish in {timeout:.0f} s: {list(argv)}") from None
+        seconds = time.perf_counter() - start
         if done.returncode != 0:
             raise CountError(f"the counted guest program exited with {done.returncode}: {list(argv)}\n"
                              f"{done.stderr.strip()[-2000:]}")
+        if plugin is None:
+            return None, seconds
         if not out.is_file():
             raise CountError(f"the qemu plugin wrote no counts (was it loaded?): {done.stderr.strip()[-2000:]}")
-        return parse_counts(out.read_text())
+        return parse_counts(out.read_text()), seconds
+
+
+def count(prefix: Path, rootfs: Path, plugin: Path, argv: Sequence[str], env: Mapping[str, str], **kwargs) -> Counts:
+    """The counts of one guest process (:func:`run_guest` with the plugin)."""
+    counts, _ = run_guest(prefix, rootfs, plugin, argv, env, **kwargs)
+    assert counts is not None
+    return counts
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,6 +265,13 @@ def _median(values: Sequence[int]) -> float:
     return float(values[mid]) if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
 
 
+def guest_argv(bundle: Path, inputs: Path, src: Path, frames: int) -> list[str]:
+    """The guest command that runs :mod:`edgedrive.insn_guest` on a bundle's encoder and actor."""
+    bundle = Path(bundle).resolve()
+    return ["/opt/edge-venv/bin/python", str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
+            str(bundle / "encoder.onnx"), str(bundle / "actor.onnx"), str(Path(inputs).resolve()), str(frames)]
+
+
 def count_bundle(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, inputs: Path, src: Path,
                  frames: int = 20, processes: int = 3) -> dict[str, dict[str, float]]:
     """Instructions per frame of a bundle's encoder and actor on the emulated Pi: ``processes`` guest
@@ -257,10 +279,30 @@ def count_bundle(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, inputs:
     from edgedrive.bundle import verify_bundle
 
     verify_bundle(bundle)
-    argv = ["/opt/edge-venv/bin/python", str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
-            str(Path(bundle).resolve() / "encoder.onnx"), str(Path(bundle).resolve() / "actor.onnx"),
-            str(Path(inputs).resolve()), str(frames)]
+    argv = guest_argv(bundle, inputs, src, frames)
     return summarize([count(prefix, rootfs, plugin, argv, guest_env(src)) for _ in range(processes)])
+
+
+def counting_overhead(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, inputs: Path, src: Path,
+                      frames: int = 20, processes: int = 3) -> dict[str, float]:
+    """The counter's cost and spread on one bundle, in one run: ``processes`` counted and as many
+    uncounted guest processes, alternated (so that a change in the host's load hits both), their median
+    wall seconds and the ratio; and the counts' spread across the counted processes."""
+    from edgedrive.bundle import verify_bundle
+
+    verify_bundle(bundle)
+    argv, env = guest_argv(bundle, inputs, src, frames), guest_env(src)
+    counted, plain, runs = [], [], []
+    for _ in range(processes):
+        counts, seconds = run_guest(prefix, rootfs, plugin, argv, env)
+        runs.append(counts)
+        counted.append(seconds)
+        plain.append(run_guest(prefix, rootfs, None, argv, env)[1])
+    summary = summarize(runs)
+    return {"counted_s_median": _median(counted), "uncounted_s_median": _median(plain),
+            "overhead_ratio": _median(counted) / _median(plain),
+            "encoder_insns_median": summary["encoder"]["median"], "actor_insns_median": summary["actor"]["median"],
+            "encoder_spread": summary["encoder"]["spread"], "actor_spread": summary["actor"]["spread"]}
 
 
 def main(argv: list[str] | None = None) -> int:
