@@ -72,8 +72,6 @@ REPRODUCED = ("collect", "train_vae", "train_ppo", "export", "quantize")
 
 def outputs(root: Path) -> str:
     """The content hashes ``dvc.lock`` records for the reproducible stages' cached outputs."""
-    import yaml
-
     lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
     lines = ["**Outputs** (`dvc.lock`: what a fresh clone's `dvc repro` writes again, byte for byte)", "",
              "| stage | output | md5 |", "|---|---|---|"]
