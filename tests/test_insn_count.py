@@ -13,7 +13,7 @@ import pytest
 from edgedrive import insn_count
 from edgedrive.compose import compose_params
 from edgedrive.config import from_dict
-from edgedrive.emulator import GUEST_CPUINFO, GUEST_PYTHON, EmulatedPi
+from edgedrive.emulator import GUEST_PYTHON
 from edgedrive.insn_count import CountError, Counts, marker, parse_counts
 from edgedrive.trivial_models import actor_graph, encoder_graph, save
 
@@ -112,11 +112,7 @@ def test_build_plugin_reports_compiler_errors(tmp_path):
 def counter(tmp_path_factory):
     """(prefix, rootfs, plugin): the emulated Pi's root filesystem (built if missing) seen by the
     dynamic qemu, and the plugin."""
-    pi = EmulatedPi(from_dict(compose_params()).edge, SRC)
-    rootfs = pi.ensure()
-    cache = tmp_path_factory.mktemp("insn-cache")
-    prefix = insn_count.guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache)
-    return prefix, rootfs, insn_count.build_plugin(cache)
+    return insn_count.setup_counter(from_dict(compose_params()).edge, SRC, tmp_path_factory.mktemp("insn-cache"))
 
 
 def _loop_program(n: int) -> list[str]:

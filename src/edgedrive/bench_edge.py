@@ -28,6 +28,7 @@ import numpy as np
 from edgedrive import bundle
 from edgedrive.config import Config, load
 from edgedrive.pil import EdgeNode, client_for
+from edgedrive.shards import load_frames
 from edgedrive.stats import median_spread
 
 TARGET_PROTOCOL_MS = 1.0
@@ -56,12 +57,11 @@ def protocol_overhead(cfg: Config, steps: int) -> dict[str, float]:
     return {f"protocol/{k}_ms_median": float(np.median(v)) for k, v in timings.items()}
 
 
-def bundle_latencies(cfg: Config, frames: int) -> dict[str, float]:
-    """Per precision: median ms per frame (3 timed passes over ``frames`` frames) emulated and on the host."""
+def bundle_latencies(cfg: Config, pixels: np.ndarray, nav: np.ndarray, frames: int) -> dict[str, float]:
+    """Per precision: median ms per frame (3 timed passes over ``frames`` of collect's frames, evenly
+    spread) emulated and on the host."""
     from edgedrive.edge_eval import run_batch, runtime_label
-    from edgedrive.shards import load_frames
 
-    pixels, nav = load_frames(cfg.paths.frames, with_nav=True)
     pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
     out: dict[str, float] = {}
     label = runtime_label(cfg.edge)
@@ -82,22 +82,14 @@ def bundle_latencies(cfg: Config, frames: int) -> dict[str, float]:
     return out
 
 
-def counting(cfg: Config, frames: int, processes: int) -> dict[str, float]:
+def counting(cfg: Config, pixels: np.ndarray, nav: np.ndarray, frames: int, processes: int) -> dict[str, float]:
     """The instruction counter on the INT8 bundle: counts per frame, spread, overhead (see insn_count)."""
     from edgedrive import insn_count
-    from edgedrive.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
-    from edgedrive.shards import load_frames
 
     src = Path(insn_count.__file__).resolve().parents[1]
-    rootfs = EmulatedPi(cfg.edge, src).ensure()
-    cache = cache_root()
-    prefix = insn_count.guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache)
-    plugin = insn_count.build_plugin(cache)
-    pixels, nav = load_frames(cfg.paths.frames, with_nav=True)
-    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    prefix, rootfs, plugin = insn_count.setup_counter(cfg.edge, src)
     with tempfile.TemporaryDirectory(prefix="bench-edge-count-") as tmp:
-        inputs = Path(tmp) / "in.npz"
-        np.savez(inputs, pixels=pixels[pick], nav=nav[pick])
+        inputs = insn_count.write_inputs(Path(tmp) / "in.npz", pixels, nav, frames)
         figures = insn_count.counting_overhead(prefix, rootfs, plugin, Path(cfg.paths.onnx) / "int8", inputs, src,
                                                frames, processes)
     return {f"count/int8_{key}": float(value) for key, value in figures.items()}
@@ -119,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             print(f"error: bundles missing for {missing} in {cfg.paths.onnx}: run `dvc repro quantize` first", file=sys.stderr)
             return 1
-        figures.update(bundle_latencies(cfg, args.frames))
+        pixels, nav = load_frames(cfg.paths.frames, with_nav=True)  # once, for both
+        figures.update(bundle_latencies(cfg, pixels, nav, args.frames))
         if args.count_processes > 0:
-            figures.update(counting(cfg, args.frames, args.count_processes))
+            figures.update(counting(cfg, pixels, nav, args.frames, args.count_processes))
     width = max(len(k) for k in figures)
     print(f"{'figure':<{width}}  value")
     for key, value in figures.items():

@@ -27,12 +27,17 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import statistics
 import subprocess
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
+
+if TYPE_CHECKING:
+    from edgedrive.config import EdgeConfig
 
 PLUGIN_SOURCE = Path(__file__).with_name("insn_plugin.c")
 CFLAGS = ("-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wextra", "-Werror")
@@ -160,6 +165,24 @@ def guest_prefix(rootfs: Path, cpuinfo: Path, cache: Path) -> Path:
     return prefix
 
 
+class Counter(NamedTuple):
+    """What a count needs: qemu's ``-L`` prefix, the root filesystem behind it, the plugin."""
+
+    prefix: Path
+    rootfs: Path
+    plugin: Path
+
+
+def setup_counter(edge_cfg: EdgeConfig, src: Path, cache: Path | None = None) -> Counter:
+    """The emulated Pi's root filesystem (built if missing), its prefix and the plugin, cached in
+    ``cache`` (default: the emulator's cache)."""
+    from edgedrive.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
+
+    rootfs = EmulatedPi(edge_cfg, src).ensure()
+    cache = Path(cache) if cache is not None else cache_root()
+    return Counter(guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache), rootfs, build_plugin(cache))
+
+
 def guest_file(rootfs: Path, guest_path: str, max_links: int = 40) -> Path:
     """The host path of ``guest_path`` inside ``rootfs``, following symlinks as the guest would (an
     absolute link target is inside the root filesystem, not the host's)."""
@@ -232,15 +255,16 @@ def count(prefix: Path, rootfs: Path, plugin: Path, argv: Sequence[str], env: Ma
 # ---------------------------------------------------------------------------------------------
 # Counting a bundle: the encoder's and the actor's instructions per frame
 
-GUEST_ENV_BASE = {"PATH": "/opt/edge-venv/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8",
-                  "PYTHONHASHSEED": "0", "PYTHONDONTWRITEBYTECODE": "1"}
 REGIONS = {"encoder": 0, "actor": 1}  # insn_guest.py's tags
 
 
 def guest_env(src: Path) -> dict[str, str]:
     """The fixed environment a counted guest runs in: the checkout's ``src`` on PYTHONPATH and nothing
     of the host's (its size and content move the guest's stack, and with it the count)."""
-    return {**GUEST_ENV_BASE, "PYTHONPATH": str(Path(src).resolve())}
+    from edgedrive.emulator import GUEST_VENV
+
+    return {"PATH": f"{GUEST_VENV}/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PYTHONHASHSEED": "0",
+            "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(Path(src).resolve())}
 
 
 def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:
@@ -252,24 +276,30 @@ def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:
         if not all(per_process):
             raise CountError(f"a counted process recorded no {name} region")
         everything = sorted(c for counts in per_process for c in counts)
-        medians = [float(_median(counts)) for counts in per_process]
-        out[name] = {"median": float(_median(everything)), "min": float(everything[0]),
+        medians = [float(statistics.median(counts)) for counts in per_process]
+        out[name] = {"median": float(statistics.median(everything)), "min": float(everything[0]),
                      "max": float(everything[-1]), "process_medians": medians,
                      "spread": (max(medians) - min(medians)) / min(medians)}
     return out
 
 
-def _median(values: Sequence[int]) -> float:
-    values = sorted(values)
-    mid = len(values) // 2
-    return float(values[mid]) if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
-
-
 def guest_argv(bundle: Path, inputs: Path, src: Path, frames: int) -> list[str]:
     """The guest command that runs :mod:`edgedrive.insn_guest` on a bundle's encoder and actor."""
+    from edgedrive.emulator import GUEST_PYTHON
+
     bundle = Path(bundle).resolve()
-    return ["/opt/edge-venv/bin/python", str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
+    return [GUEST_PYTHON, str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
             str(bundle / "encoder.onnx"), str(bundle / "actor.onnx"), str(Path(inputs).resolve()), str(frames)]
+
+
+def write_inputs(path: Path, pixels, nav, frames: int) -> Path:
+    """``frames`` frames and their nav features, evenly spread over ``pixels``, as insn_guest.py reads
+    them."""
+    import numpy as np
+
+    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    np.savez(path, pixels=pixels[pick], nav=nav[pick])
+    return Path(path)
 
 
 def count_bundle(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, inputs: Path, src: Path,
@@ -299,8 +329,8 @@ def counting_overhead(prefix: Path, rootfs: Path, plugin: Path, bundle: Path, in
         counted.append(seconds)
         plain.append(run_guest(prefix, rootfs, None, argv, env)[1])
     summary = summarize(runs)
-    return {"counted_s_median": _median(counted), "uncounted_s_median": _median(plain),
-            "overhead_ratio": _median(counted) / _median(plain),
+    counted_s, plain_s = statistics.median(counted), statistics.median(plain)
+    return {"counted_s_median": counted_s, "uncounted_s_median": plain_s, "overhead_ratio": counted_s / plain_s,
             "encoder_insns_median": summary["encoder"]["median"], "actor_insns_median": summary["actor"]["median"],
             "encoder_spread": summary["encoder"]["spread"], "actor_spread": summary["actor"]["spread"]}
 
@@ -311,36 +341,27 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
-    import numpy as np
-
     from edgedrive.compose import compose_params
     from edgedrive.config import from_dict
-    from edgedrive.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
-    from edgedrive.shards import read_manifest
+    from edgedrive.shards import load_frames
 
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("--bundle", action="append", required=True, type=Path)
     parser.add_argument("--frames-dir", type=Path, default=Path("data/frames"),
-                        help="collect's shards: the first shard's frames and nav are the inputs")
+                        help="collect's shards: the inputs are frames and nav evenly spread over them")
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--processes", type=int, default=3)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     src = Path(__file__).resolve().parents[1]
-    pi = EmulatedPi(from_dict(compose_params()).edge, src)
-    rootfs = pi.ensure()
-    cache = cache_root()
-    prefix = guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache)
-    plugin = build_plugin(cache)
-    first = read_manifest(args.frames_dir)["shards"][0]["file"]
+    prefix, rootfs, plugin = setup_counter(from_dict(compose_params()).edge, src)
+    pixels, nav = load_frames(args.frames_dir, with_nav=True)
     results = {}
     with tempfile.TemporaryDirectory(prefix="edgedrive-count-in-") as tmp:
-        with np.load(args.frames_dir / first) as shard:
-            pick = np.linspace(0, len(shard["frames"]) - 1, args.frames).astype(int)
-            np.savez(Path(tmp) / "in.npz", pixels=shard["frames"][pick], nav=shard["nav"][pick])
+        inputs = write_inputs(Path(tmp) / "in.npz", pixels, nav, args.frames)
         for bundle in args.bundle:
-            results[str(bundle)] = count_bundle(prefix, rootfs, plugin, bundle, Path(tmp) / "in.npz", src,
-                                                args.frames, args.processes)
+            results[str(bundle)] = count_bundle(prefix, rootfs, plugin, bundle, inputs, src, args.frames,
+                                                args.processes)
             for name, s in results[str(bundle)].items():
                 print(f"{bundle} {name}: median {s['median']:,.0f} guest instructions per frame "
                       f"(min {s['min']:,.0f}, max {s['max']:,.0f}; spread across {args.processes} processes "
