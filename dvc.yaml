@@ -149,6 +149,30 @@ stages:
       - ${paths.metrics}/edge_eval.json:
           cache: false
 
+  edge_count:
+    cmd: python pipeline/edge_count.py
+    deps:
+      - pipeline/edge_count.py
+      - src/edgedrive/edge_count.py
+      - src/edgedrive/insn_count.py
+      - src/edgedrive/insn_guest.py
+      - src/edgedrive/insn_plugin.c
+      - src/edgedrive/pi4_estimate.py
+      - src/edgedrive/emulator.py
+      - src/edgedrive/edge
+      - docker/edge-requirements.txt
+      - ${paths.onnx}/fp32
+      - ${paths.onnx}/fp16
+      - ${paths.onnx}/int8
+      - ${paths.dataset}
+    params:
+      - edge.qemu_cpu
+      - edge.debian_suite
+      - edge_cost
+    metrics:
+      - ${paths.metrics}/edge_count.json:
+          cache: false
+
   pil:
     cmd: python pipeline/pil.py
     deps:
@@ -203,6 +227,7 @@ stages:
       - pipeline/gate.py
       - src/edgedrive/gates.py
       - ${paths.metrics}/edge_eval.json
+      - ${paths.metrics}/edge_count.json
       - ${paths.metrics}/pil.json
       - ${paths.metrics}/generate_dataset.json
       - ${paths.onnx}/fp32

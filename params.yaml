@@ -133,6 +133,22 @@ edge:
   latency_frames: 100
   container_engine: podman
   image: ''
+edge_cost:
+  processes: 3
+  frames: 20
+  max_spread: 0.005
+  clock_ghz: 1.5
+  cpi:
+    fp32:
+      optimistic: 0.77
+      pessimistic: 5.17
+    fp16:
+      optimistic: 0.77
+      pessimistic: 5.17
+    int8:
+      optimistic: 0.73
+      pessimistic: 2.87
+  calibration: reports/pi4_calibration.md
 pil:
   precision: int8
   mode: lockstep
@@ -148,10 +164,12 @@ pil:
   - 50.0
 gates:
   int8_rmse_max: 0.005
-  emulated_inference_ms_max: 45.0
-  loop_latency_ms_max: 70.0
-  comm_ms_max: 12.0
+  rmse_vs_champion_max_increase: 0.001
+  insns_vs_champion_margin: 0.03
+  policy_period_ms: 200.0
+  realtime_margin: 0.5
   distance_ratio_min: 0.98
+  distance_ratio_vs_champion_max_drop: 0.01
   runs: 3
 seeds:
   extra:

@@ -9,6 +9,7 @@ defaults:
   - dataset: thesis
   - quantize: ptq
   - edge: emulated_pi
+  - edge_cost: pi4
   - pil: int8_lockstep
   - gates: default
   - seeds: three

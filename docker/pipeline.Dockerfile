@@ -27,12 +27,14 @@ ENV PIP_NO_CACHE_DIR=1 \
     HOME=/home/edgedrive
 
 # git for DVC; debootstrap, qemu-user-static and proot for the emulated Pi that edge_eval and pil start
-# (src/edgedrive/emulator.py: as root, in a privileged container, as docker/compose.yaml runs it).
+# (src/edgedrive/emulator.py: as root, in a privileged container, as docker/compose.yaml runs it);
+# qemu-user (bookworm's dynamic 7.2, which loads TCG plugins; qemu-user-static does not) and gcc for
+# the instruction counter that edge_count runs (src/edgedrive/insn_count.py builds its plugin).
 # Not version-pinned: Debian's security updates replace a pinned version within weeks and the build
 # would break; the base image's suite pins the major version.
 # hadolint ignore=DL3008
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends git debootstrap qemu-user-static proot ca-certificates \
+    && apt-get install -y --no-install-recommends git debootstrap qemu-user-static qemu-user gcc libc6-dev proot ca-certificates \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --create-home --uid 1000 edgedrive
 

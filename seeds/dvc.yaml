@@ -123,6 +123,34 @@ stages:
         - ${paths.seeds}/${item}/metrics/edge_eval.json:
             cache: false
 
+  edge_count_seed:
+    foreach: ${seeds.extra}
+    do:
+      wdir: ..
+      cmd: python pipeline/edge_count_seed.py ${item}
+      deps:
+        - pipeline/edge_count_seed.py
+        - src/edgedrive/seeds.py
+        - src/edgedrive/edge_count.py
+        - src/edgedrive/insn_count.py
+        - src/edgedrive/insn_guest.py
+        - src/edgedrive/insn_plugin.c
+        - src/edgedrive/pi4_estimate.py
+        - src/edgedrive/emulator.py
+        - src/edgedrive/edge
+        - docker/edge-requirements.txt
+        - ${paths.seeds}/${item}/model/onnx/fp32
+        - ${paths.seeds}/${item}/model/onnx/fp16
+        - ${paths.seeds}/${item}/model/onnx/int8
+        - ${paths.seeds}/${item}/data/eval
+      params:
+        - edge.qemu_cpu
+        - edge.debian_suite
+        - edge_cost
+      metrics:
+        - ${paths.seeds}/${item}/metrics/edge_count.json:
+            cache: false
+
   pil_seed:
     foreach: ${seeds.extra}
     do:
@@ -159,6 +187,7 @@ stages:
         - src/edgedrive/seeds.py
         - src/edgedrive/gates.py
         - ${paths.seeds}/${item}/metrics/edge_eval.json
+        - ${paths.seeds}/${item}/metrics/edge_count.json
         - ${paths.seeds}/${item}/metrics/pil.json
         - ${paths.seeds}/${item}/metrics/generate_dataset.json
       params:
@@ -179,6 +208,7 @@ stages:
       - ${paths.metrics}/generate_dataset.json
       - ${paths.metrics}/quantize.json
       - ${paths.metrics}/edge_eval.json
+      - ${paths.metrics}/edge_count.json
       - ${paths.metrics}/pil.json
       - ${paths.metrics}/gate.json
       - ${paths.plots}/train_ppo/iterations.csv

@@ -21,7 +21,7 @@ from edgedrive.compose import compose_params
 
 pytestmark = pytest.mark.slow
 STAGES = {
-    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pil", "pil_realtime", "gate",
+    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "edge_count", "pil", "pil_realtime", "gate",
 }
 SEED_STAGES = {"train_seed", "seeds_table"}  # seeds/dvc.yaml (test_seeds.py) may have run in the same repo
 
@@ -47,6 +47,7 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "metrics/quantize.json",
         "reports/quantize.md",
         "metrics/edge_eval.json",
+        "metrics/edge_count.json",
         "metrics/pil.json",
         "metrics/pil_realtime.json",
         "reports/pil_realtime.md",
@@ -60,7 +61,16 @@ def test_repro_writes_every_declared_output(smoke_repo):
     ppo = json.loads((smoke_repo / "metrics/train_ppo.json").read_text())
     assert ppo["frames"] >= 512 and ppo["eval_episodes"] == 1
     gate = json.loads((smoke_repo / "metrics/gate.json").read_text())
-    assert gate["passed"] and len(gate["verdicts"]) == 5
+    # a fresh registry has no champion: the absolute gates only (RMSE, real-time budget, distance ratio)
+    assert gate["passed"] and gate["champion"] is None and len(gate["verdicts"]) == 3
+    assert "not gated" in gate["informational"]["label"]
+    counted = json.loads((smoke_repo / "metrics/edge_count.json").read_text())
+    assert set(counted["precisions"]) == {"fp32", "fp16", "int8"} and counted["processes"] == 3
+    for p, c in counted["precisions"].items():
+        assert c["spread"] <= 0.005, p  # issue 16's bound, across 3 guest processes
+        assert c["encoder"]["min"] <= c["encoder"]["median"] <= c["encoder"]["max"]
+        assert c["insns_per_frame"] == c["encoder"]["median"] + c["actor"]["median"] > 0
+        assert 0 < c["pi4_ms"]["optimistic"] < c["pi4_ms"]["pessimistic"]
     edge_eval = json.loads((smoke_repo / "metrics/edge_eval.json").read_text())
     assert edge_eval["label"] == "emulated" and set(edge_eval["precisions"]) == {"fp32", "fp16", "int8"}
     # fp16 and int8 over every frame; fp32 (the reference's own model, a numerics check) over the 8 latency frames

@@ -90,14 +90,20 @@ def test_versions_carry_metrics_hashes_and_verdicts(gated_on_server, mlflow_serv
     for precision in ("fp32", "fp16", "int8"):
         mv = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name=f"edgedrive-{precision}", alias="candidate")
         tags = {t["key"]: t["value"] for t in mv["model_version"]["tags"]}
-        for key in ("rmse_vs_fp32", "inference_ms_host", "inference_ms_emulated", "size_bytes", "sha256.encoder.onnx", "sha256.actor.onnx"):
+        for key in ("rmse_vs_fp32", "inference_ms_host", "inference_ms_emulated", "size_bytes", "sha256.encoder.onnx",
+                    "sha256.actor.onnx", "encoder_insns_per_frame", "actor_insns_per_frame", "insns_per_frame",
+                    "pi4_ms_estimated_optimistic", "pi4_ms_estimated_pessimistic", "pi4_label", "insns_label"):
             assert key in tags, (precision, key)
+        counted = json.loads((repo / "metrics/edge_count.json").read_text())["precisions"][precision]
+        assert int(tags["insns_per_frame"]) == round(counted["insns_per_frame"])  # the count measured in this run
+        assert float(tags["pi4_ms_estimated_optimistic"]) <= float(tags["pi4_ms_estimated_pessimistic"])
         manifest = json.loads((repo / f"models/onnx/{precision}/manifest.json").read_text())
         assert tags["sha256.encoder.onnx"] == manifest["files"]["encoder.onnx"]["sha256"]
     int8 = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="candidate")["model_version"]
     tags = {t["key"]: t["value"] for t in int8["tags"]}
     for key in ("loop_latency_ms", "comm_ms", "distance_m", "reward", "distance_ratio", "gates_passed"):
         assert key in tags, key
+    assert tags["gated_against"] == "no champion: absolute thresholds only"  # a fresh registry
     assert {f"gate.{v['gate']}" for v in gate["verdicts"]} <= set(tags)
     assert tags["gates_passed"] == str(gate["passed"]).lower()
     run = _get(mlflow_server, "/api/2.0/mlflow/runs/get", run_id=int8["run_id"])["run"]
@@ -121,3 +127,20 @@ def test_promote_follows_the_gates(gated_on_server, mlflow_server):
     _post(mlflow_server, "/api/2.0/mlflow/model-versions/set-tag", {"name": "edgedrive-int8", "version": version, "key": "gates_passed", "value": "false"})
     refused = _run(promote, cwd=repo)
     assert refused.returncode == 1 and "refusing" in refused.stderr
+
+
+def test_the_next_gate_compares_with_the_champion(gated_on_server, mlflow_server):
+    """After a promotion, the gate reads that champion from the registry: the same bundle and metrics
+    gated again meet the champion-relative gates, and the verdicts name the champion."""
+    repo, _ = gated_on_server
+    champion = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="champion")
+    version = champion["model_version"]["version"]  # promoted by test_promote_follows_the_gates
+    env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_server}
+    proc = _run([sys.executable, "pipeline/gate.py"], cwd=repo, env=env, timeout=300)
+    gate = json.loads((repo / "metrics/gate.json").read_text())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert gate["champion"]["version"] == version
+    relative = {v["gate"]: v for v in gate["verdicts"] if v["gate"].endswith("_vs_champion")}
+    assert set(relative) == {"insns_vs_champion", "rmse_vs_champion", "distance_ratio_vs_champion"}
+    assert all(v["passed"] for v in relative.values())
+    assert f"Gated against: champion version {version}." in (repo / "reports/gate.md").read_text()

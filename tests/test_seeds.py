@@ -83,7 +83,7 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
             assert (run / "model" / "onnx" / precision / "manifest.json").is_file()
         assert (run / "data" / "eval" / "episodes.json").is_file()  # the seed's own evaluation dataset
         metrics = {n: json.loads((run / "metrics" / f"{n}.json").read_text())
-                   for n in ("generate_dataset", "quantize", "edge_eval", "pil", "gate")}
+                   for n in ("generate_dataset", "quantize", "edge_eval", "edge_count", "pil", "gate")}
         assert len(metrics["generate_dataset"]["episodes"]) == episodes
         row = table["seeds"][str(seed)]
         assert row["completed"] == metrics["generate_dataset"]["completed"]
@@ -92,7 +92,9 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
         assert metrics["quantize"]["int8_search"]["met_budget"]
         assert row["int8_float_layers"] == len(metrics["quantize"]["int8_search"]["float_layers"])
         assert row["gates_passed"] == sum(v["passed"] for v in metrics["gate"]["verdicts"])
-        assert row["gates"] == 5 and row["distance_ratio"] == metrics["pil"]["distance_ratio"]
+        # no champion in the smoke repo's registry: the 3 absolute gates
+        assert row["gates"] == 3 and row["distance_ratio"] == metrics["pil"]["distance_ratio"]
+        assert metrics["edge_count"]["precisions"]["int8"]["spread"] <= 0.005  # the seed's own bundles, counted
         assert (run / "plots" / "train_ppo" / "iterations.csv").is_file()
         assert (run / "reports" / "quantize.md").is_file() and (run / "reports" / "gate.md").is_file()
     # the main seed's row is the main pipeline's own evaluation and verdict

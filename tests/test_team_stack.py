@@ -21,8 +21,8 @@ from conftest import _run, make_smoke_repo
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("collect", "train_vae", "train_ppo", "generate_dataset", "export", "quantize", "edge_eval", "pil",
-          "pil_realtime", "gate")
+STAGES = ("collect", "train_vae", "train_ppo", "generate_dataset", "export", "quantize", "edge_eval", "edge_count",
+          "pil", "pil_realtime", "gate")
 
 
 def _free_port() -> int:

@@ -1,16 +1,14 @@
-# Thresholds of a model version on the default config (lean encoder, conf/vae/lean.yaml), emulated Pi
-# runtime. Latencies are medians over >= `runs` runs. Each threshold sits far enough above what was
-# measured here (2-core shared machine, qemu-user Cortex-A72) that load does not flap it, and close
-# enough that a regression (an fp32-speed encoder, a stalled link, a policy that drives differently)
-# fails it.
-#
-# Measured (2026-12-13, default dvc repro): INT8 encoder+actor 21.2 ms/frame emulated, 3 timed passes
-# 21.0-23.0 (fp32 87.1, fp16 85.9); PIL loop 25.9 ms median per step, per-episode medians 23.5-35.0 ms;
-# communication 1.14 ms median (earlier runs under other jobs' load: 4.4-5.7 ms; the edge's receive path
-# runs under emulation; host loopback is 0.19 ms, see the benchmark).
-int8_rmse_max: 0.005              # our goal (thesis INT8: 0.00860)
-emulated_inference_ms_max: 45.0   # 2.1x the measured 21.2 ms; an fp32- or fp16-speed model (86-87 ms) fails
-loop_latency_ms_max: 70.0         # 2x the worst episode (35.0 ms); an fp32-speed edge (~90 ms) fails
-comm_ms_max: 12.0                 # 2x the worst seen under load (5.7 ms); the 1 ms goal is the host figure
-distance_ratio_min: 0.98          # our goal: PIL keeps >= 98 % of the host's distance
+# Thresholds of a model version on the default config. Every gate reads a figure that the host's load
+# cannot move: the INT8 action-mean RMSE, guest instruction counts (metrics/edge_count.json), the PIL
+# distance ratio, and a pessimistic estimated Pi 4 step. The emulated milliseconds (edge_eval, pil)
+# are recorded beside the verdicts in gate.json, not gated. The *_champion gates compare the
+# candidate with the version holding alias `champion` in the MLflow registry; without one, only the
+# absolute thresholds apply.
+int8_rmse_max: 0.005                        # our goal (thesis INT8: 0.00860)
+rmse_vs_champion_max_increase: 0.001        # a fifth of the gate: the same bundle re-evaluated gives the same RMSE
+insns_vs_champion_margin: 0.03              # counts repeat within 0.2 %; a 3 % heavier model is a regression
+policy_period_ms: 200.0                     # 5 Hz policy
+realtime_margin: 0.5                        # pessimistic Pi 4 compute + measured communication <= 100 ms
+distance_ratio_min: 0.98                    # our goal: PIL keeps >= 98 % of the host's distance
+distance_ratio_vs_champion_max_drop: 0.01   # PIL episodes are seeded: the same policy drives the same route
 runs: 3

@@ -324,21 +324,65 @@ class PilConfig:
 
 
 @dataclass
+class CpiBand:
+    """Cycles per guest instruction on a Pi 4's Cortex-A72: the optimistic and the pessimistic end."""
+
+    optimistic: float
+    pessimistic: float
+
+
+@dataclass
+class Pi4CpiConfig:
+    """The CPI band per precision (its kernels differ: fp32 NEON FMAs, int8 widening multiplies)."""
+
+    fp32: CpiBand
+    fp16: CpiBand
+    int8: CpiBand
+
+
+@dataclass
+class EdgeCostConfig:
+    """The edge_count stage: guest instruction counts of every precision's bundle under qemu (exact, the
+    host's load cannot move them) and the Raspberry Pi 4 latency they imply (docs/pi4-cost-model.md)."""
+
+    processes: int
+    """Counted guest processes per precision (>= 3: the spread across processes is a check)."""
+    frames: int
+    """Counted frames per process (after the guest's warm-up calls), evenly spread over the dataset."""
+    max_spread: float
+    """Largest accepted spread of the per-process medians ((max - min) / min); above it the count fails."""
+    clock_ghz: float
+    """The Pi 4's Cortex-A72 clock."""
+    cpi: Pi4CpiConfig
+    """Cycles per instruction, per precision: estimated Pi 4 ms = instructions x CPI / clock."""
+    calibration: str
+    """Where the CPI band comes from (the report the calibration command wrote)."""
+
+
+@dataclass
 class GatesConfig:
-    """Thresholds a model version must meet; each value's margin is explained in conf/gates/*.yaml."""
+    """Thresholds a model version must meet; each value's margin is explained in conf/gates/*.yaml.
+    Every gate reads a figure the host's load cannot move (counts, RMSE, distance) or bounds a
+    pessimistic estimate; emulated milliseconds are recorded beside them, not gated."""
 
     int8_rmse_max: float
     """INT8 action-mean RMSE against fp32 over the evaluation dataset."""
-    emulated_inference_ms_max: float
-    """Median INT8 encoder+actor time per frame on the emulated Pi (emulated, not Pi time)."""
-    loop_latency_ms_max: float
-    """Median PIL loop latency per step."""
-    comm_ms_max: float
-    """Median communication time per step (round trip − edge compute)."""
+    rmse_vs_champion_max_increase: float
+    """The candidate's INT8 RMSE may exceed the champion's by at most this much."""
+    insns_vs_champion_margin: float
+    """The candidate's INT8 guest instructions per frame (encoder + actor) may exceed the champion's by
+    at most this fraction."""
+    policy_period_ms: float
+    """The policy's period (200 ms at 5 Hz): the real-time budget of one PIL step."""
+    realtime_margin: float
+    """The pessimistic estimated Pi 4 step (compute + measured communication) must fit
+    policy_period_ms x (1 - realtime_margin)."""
     distance_ratio_min: float
     """PIL distance / host distance."""
+    distance_ratio_vs_champion_max_drop: float
+    """The candidate's distance ratio may fall below the champion's by at most this much."""
     runs: int
-    """Repeated measurements behind every latency median (>= 3)."""
+    """Repeated measurements behind every measured median (>= 3)."""
 
 
 @dataclass
@@ -392,6 +436,7 @@ class Config:
     quantize: QuantizeConfig
     edge: EdgeConfig
     pil: PilConfig
+    edge_cost: EdgeCostConfig
     gates: GatesConfig
     seeds: SeedsConfig
     tracking: TrackingConfig
@@ -453,10 +498,14 @@ def _positive(cfg: Config) -> dict[str, float]:
         "pil.sigma": cfg.pil.sigma,
         "pil.realtime_hz": cfg.pil.realtime_hz,
         "gates.int8_rmse_max": cfg.gates.int8_rmse_max,
-        "gates.emulated_inference_ms_max": cfg.gates.emulated_inference_ms_max,
-        "gates.loop_latency_ms_max": cfg.gates.loop_latency_ms_max,
-        "gates.comm_ms_max": cfg.gates.comm_ms_max,
+        "gates.policy_period_ms": cfg.gates.policy_period_ms,
         "gates.distance_ratio_min": cfg.gates.distance_ratio_min,
+        "edge_cost.processes": cfg.edge_cost.processes,
+        "edge_cost.frames": cfg.edge_cost.frames,
+        "edge_cost.max_spread": cfg.edge_cost.max_spread,
+        "edge_cost.clock_ghz": cfg.edge_cost.clock_ghz,
+        **{f"edge_cost.cpi.{p}.{end}": getattr(getattr(cfg.edge_cost.cpi, p), end)
+           for p in ("fp32", "fp16", "int8") for end in ("optimistic", "pessimistic")},
     }
 
 
@@ -546,6 +595,18 @@ def validate(cfg: Config) -> Config:
     rates = cfg.pil.realtime_rates_hz
     if not rates or not all(math.isfinite(r) and r > 0 for r in rates) or len(set(rates)) != len(rates):
         raise ConfigError(f"pil.realtime_rates_hz must be distinct rates > 0, got {rates}")
+    g = cfg.gates
+    for key in ("rmse_vs_champion_max_increase", "insns_vs_champion_margin", "distance_ratio_vs_champion_max_drop"):
+        if not getattr(g, key) >= 0:
+            raise ConfigError(f"gates.{key} must be >= 0, got {getattr(g, key)}")
+    if not 0 <= g.realtime_margin < 1:
+        raise ConfigError(f"gates.realtime_margin must lie in [0, 1), got {g.realtime_margin}")
+    for p in ("fp32", "fp16", "int8"):
+        band = getattr(cfg.edge_cost.cpi, p)
+        if band.optimistic > band.pessimistic:
+            raise ConfigError(f"edge_cost.cpi.{p}: optimistic ({band.optimistic}) must be <= pessimistic ({band.pessimistic})")
+    if cfg.edge_cost.processes < 3:
+        raise ConfigError(f"edge_cost.processes must be >= 3 (the spread across processes is checked), got {cfg.edge_cost.processes}")
     if cfg.gates.runs < 3:
         raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
     seeds = cfg.seeds.extra

@@ -129,19 +129,29 @@ def rmse(root: Path) -> str:
     return "\n".join(lines)
 
 
+def _band(ms: dict[str, float], digits: int = 1) -> str:
+    return f"{ms['optimistic']:.{digits}f}–{ms['pessimistic']:.{digits}f} ms"
+
+
 def inference(root: Path) -> str:
     e = _json(root, "metrics/edge_eval.json")
+    c = _json(root, "metrics/edge_count.json")
     label = e["label"]
     lines = [
-        f"**Table 5.5: encoder + actor inference time per frame** (`metrics/edge_eval.json`; {label} = qemu-user "
-        "arm64 Cortex-A72 on this x86 host, not a Pi)",
+        "**Table 5.5: encoder + actor inference per frame** (`metrics/edge_count.json`, `metrics/edge_eval.json`). "
+        "Estimated Pi 4 = guest arm64 instructions counted under qemu (exact, the host's load cannot move them) × "
+        f"a cycles-per-instruction band / {c['clock_ghz']} GHz, calibrated as `{c['calibration']}` and "
+        f"docs/pi4-cost-model.md explain; {label} = wall time of qemu-user arm64 Cortex-A72 on this x86 host, "
+        "informational (it moves with the host's load and inflates float work).",
         "",
-        f"| | thesis | ours, {label} (median of timed passes) | ours, host |",
-        "|---|---|---|---|",
+        f"| | thesis | ours, estimated Pi 4 | ours, guest instructions (encoder + actor) | ours, {label} (informational) | ours, host |",
+        "|---|---|---|---|---|---|",
     ]
     for p in PRECISIONS:
-        r = e["precisions"][p]
-        lines.append(f"| {p.upper()} | {THESIS['inference'][p]} | {r['edge_ms_per_frame']['median']:.1f} ms | "
+        r, k = e["precisions"][p], c["precisions"][p]
+        lines.append(f"| {p.upper()} | {THESIS['inference'][p]} | {_band(k['pi4_ms'])} | "
+                     f"{k['encoder']['median'] / 1e6:.3f} M + {k['actor']['median'] / 1e6:.3f} M "
+                     f"(spread {100 * k['spread']:.2f} %) | {r['edge_ms_per_frame']['median']:.1f} ms | "
                      f"{r['host_ms_per_frame']['median']:.2f} ms |")
     return "\n".join(lines)
 
@@ -166,22 +176,28 @@ def host_table(root: Path) -> str:
 
 
 def pil_table(root: Path) -> str:
+    from edgedrive.pi4_estimate import loop_band
+
     p = _json(root, "metrics/pil.json")
+    c = _json(root, "metrics/edge_count.json")["precisions"][p["precision"]]
     m, lat = p["mean"], p["latency"]
     n = len(p["episodes"])
     label = "emulated" if p["emulated"] else p["runtime"]
     completed = sum(int(e["completed"]) for e in p["episodes"])
+    step = loop_band(c["pi4_ms"], lat["comm_ms_median"])
     lines = [
         f"**Table 5.7: {p['precision'].upper()} agent in the PIL loop, {p['mode']}, {n} episodes** (`metrics/pil.json`, "
-        f"edge = {label})",
+        f"`metrics/edge_count.json`; edge = {label})",
         "",
-        f"| | thesis (Pi 4) | ours ({label}) |",
+        f"| | thesis (Pi 4) | ours ({label} edge) |",
         "|---|---|---|",
         f"| distance | {THESIS['pil']['distance']} | {m['distance_m']:.1f} m ({100 * p['distance_ratio']:.2f} % of host); "
         f"{completed} of {n} reached the end |",
         f"| reward | {THESIS['pil']['reward']} | {m['reward']:.1f} ({100 * p['reward_ratio']:.2f} % of host) |",
-        f"| loop latency per step | {THESIS['pil']['loop']} | {lat['loop_ms_median']:.1f} ms median (edge compute "
-        f"{lat['edge_compute_ms_median']:.1f} ms) |",
+        f"| loop latency per step, estimated Pi 4 | {THESIS['pil']['loop']} | {_band(step)}: estimated Pi 4 compute "
+        f"{_band(c['pi4_ms'])} + measured communication {lat['comm_ms_median']:.2f} ms |",
+        f"| loop latency per step, {label} (informational) | – | {lat['loop_ms_median']:.1f} ms median (edge compute "
+        f"{lat['edge_compute_ms_median']:.1f} ms {label}) |",
         f"| communication per step | {THESIS['pil']['comm']} | {lat['comm_ms_median']:.2f} ms median (round trip − edge compute) |",
         f"| speed | {THESIS['pil']['speed']} | {m['speed_kmh']:.1f} km/h |",
     ]
