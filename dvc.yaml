@@ -226,6 +226,10 @@ stages:
     deps:
       - pipeline/gate.py
       - src/edgedrive/gates.py
+      - src/edgedrive/figures.py
+      - src/edgedrive/registry.py
+      - src/edgedrive/policy_pyfunc.py
+      - src/edgedrive/edge/models.py
       - ${paths.metrics}/edge_eval.json
       - ${paths.metrics}/edge_count.json
       - ${paths.metrics}/pil.json

@@ -4,9 +4,14 @@
 #   docker run --privileged --rm tonistiigi/binfmt --install arm64     # once per host: qemu in binfmt_misc
 #   docker compose -f docker/compose.yaml up -d mlflow                 # PostgreSQL + MLflow on :5000
 #   docker compose -f docker/compose.yaml run --rm pipeline            # dvc repro, logged to the server
-#   docker compose -f docker/compose.yaml --profile pil up -d edge     # the edge node, serving models/onnx/int8
+#   docker compose -f docker/compose.yaml --profile pil up -d edge     # the edge node, serving the candidate
 #   docker compose -f docker/compose.yaml run --rm pipeline sh -c \
 #     'python -m edgedrive compose edge.runtime=remote edge.host=edge edge.port=7000 && dvc repro pil'
+#
+# Serving the champion (what a Pi runs): deploy resolves models:/edgedrive-int8@champion and refuses a
+# version whose recomputed verdict fails, whoever set the alias; the edge node then serves that bundle.
+#   docker compose -f docker/compose.yaml run --rm pipeline python -m edgedrive deploy   # -> models/deployed/int8
+#   EDGE_BUNDLE=../models/deployed/int8 docker compose -f docker/compose.yaml --profile pil up -d edge
 #
 # One person needs none of this: `bash scripts/dev repro` uses a local SQLite store (README).
 # Set POSTGRES_PASSWORD in the environment (or an .env file beside this one) for anything shared.
@@ -99,7 +104,8 @@ services:
     environment:
       QEMU_CPU: cortex-a72
     volumes:
-      - ../models/onnx/${PIL_PRECISION:-int8}:/models:ro
+      # the PIL stage gates the candidate (models/onnx/int8); a deployment serves models/deployed/int8
+      - ${EDGE_BUNDLE:-../models/onnx/int8}:/models:ro
       # onnxruntime segfaults on the host's x86 cpuinfo under qemu-user: show it a Pi 4's
       - ./pi4-cpuinfo:/proc/cpuinfo:ro
     ports:

@@ -186,6 +186,8 @@ stages:
         - pipeline/seed_stage.py
         - src/edgedrive/seeds.py
         - src/edgedrive/gates.py
+        - src/edgedrive/figures.py
+        - src/edgedrive/registry.py
         - ${paths.seeds}/${item}/metrics/edge_eval.json
         - ${paths.seeds}/${item}/metrics/edge_count.json
         - ${paths.seeds}/${item}/metrics/pil.json

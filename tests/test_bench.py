@@ -111,7 +111,7 @@ def test_main_prints_and_logs_positive_figures(tmp_path, monkeypatch, capsys):
     runs = mlflow.search_runs(
         experiment_names=["edgedrive"], filter_string="tags.stage = 'bench'", output_format="list"
     )
-    assert [r.info.run_name for r in runs] == ["bench"]
+    assert len(runs) == 1 and runs[0].info.run_name.startswith("bench · ")
     logged = runs[0].data.metrics
     for key in FIGURES:
         assert logged[key] == pytest.approx(written[key]), key

@@ -20,7 +20,8 @@ from edgedrive.compose import compose_params
 from edgedrive.config import from_dict
 from edgedrive.edge_count import count_precisions, precision_figures
 from edgedrive.export import export_encoder
-from edgedrive.gates import read_champion, read_inputs, verdicts
+from edgedrive.figures import version_figures
+from edgedrive.gates import Champion, read_inputs, verdicts
 from edgedrive.stage import StageError
 from edgedrive.trivial_models import actor_graph, save
 from edgedrive.vae import VAE
@@ -70,39 +71,32 @@ def _figures(counter, bundle_dir, inputs, processes: int = PROCESSES) -> dict:
 
 
 def _same_drive(edge_count):
-    """The RMSE and driving figures held equal, so that only the count can decide."""
-    edge_eval = {"label": "emulated", "precisions": {"int8": {"rmse_mean": 0.003, "rmse_per_episode": [0.003] * 3,
-                                                             "edge_ms_per_frame": {"median": 40.0, "n": 3}}}}
-    pil = {"per_episode_median_ms": {"loop": [40.0] * 3, "comm": [0.6] * 3}, "distance_ratio": 1.0, "episodes": [{}] * 3}
-    return edge_eval, edge_count, pil
+    """The figures with the RMSE and driving held equal, so that only the count can decide."""
+    edge_eval = {"label": "emulated", "frames": 12, "precisions": {"int8": {
+        "rmse_mean": 0.003, "rmse_per_episode": [0.003] * 3, "host_ms_per_frame": {"median": 0.4, "n": 3},
+        "edge_ms_per_frame": {"median": 40.0, "n": 3}}}}
+    pil = {"precision": "int8", "per_episode_median_ms": {"loop": [40.0] * 3, "comm": [0.6] * 3}, "distance_ratio": 1.0,
+           "episodes": [{}] * 3, "mean": {"distance_m": 500.0, "reward": 300.0}}
+    counted = {"frames": FRAMES, "clock_ghz": CFG.edge_cost.clock_ghz, **edge_count}
+    return version_figures("int8", edge_eval, counted, pil, {"episodes": [], "mean": {}})
 
 
-def test_more_work_fails_the_champion_gate_and_the_same_bundle_passes_it(counter, inputs, bundles, tmp_path):
-    import mlflow
-
+def test_more_work_fails_the_champion_gate_and_the_same_bundle_passes_it(counter, inputs, bundles):
     champion_counts = _figures(counter, bundles["lean"], inputs)
-    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert read_champion(client) is None  # nothing registered yet: absolute thresholds only
-    client.create_registered_model("edgedrive-int8")
-    assert read_champion(client) is None  # a model without a champion alias
     lean = champion_counts["precisions"]["int8"]
-    mv = client.create_model_version("edgedrive-int8", source=str(bundles["lean"]), tags={
-        "insns_per_frame": f"{lean['insns_per_frame']:.0f}", "rmse_vs_fp32": "0.003", "distance_ratio": "1.0"})
-    client.set_registered_model_alias("edgedrive-int8", "champion", mv.version)
-    champion = read_champion(client)
-    assert champion.version == str(mv.version) and champion.insns_per_frame == round(lean["insns_per_frame"])
+    champion = Champion("1", lean["insns_per_frame"], rmse_vs_fp32=0.003, distance_ratio=1.0)  # as the registry reads it
 
     heavier = _figures(counter, bundles["thesis"], inputs)
     ratio = heavier["precisions"]["int8"]["insns_per_frame"] / lean["insns_per_frame"]
     assert ratio > 2.5, ratio  # the thesis widths: about 3.6x the multiply-adds
-    results = {v.gate: v for v in verdicts(CFG.gates, *_same_drive(heavier), champion)}
+    results = {v.gate: v for v in verdicts(CFG.gates, _same_drive(heavier), champion)}
     assert {g for g, v in results.items() if not v.passed} == {"insns_vs_champion"}  # it fits the real-time budget
     assert results["insns_vs_champion"].value > results["insns_vs_champion"].threshold  # on its count, not its runs
 
     again = _figures(counter, bundles["lean"], inputs)
-    results = verdicts(CFG.gates, *_same_drive(again), champion)
+    results = verdicts(CFG.gates, _same_drive(again), champion)
     assert all(v.passed for v in results)
-    first = verdicts(CFG.gates, *_same_drive(champion_counts), champion)
+    first = verdicts(CFG.gates, _same_drive(champion_counts), champion)
     assert [(v.gate, v.passed) for v in results] == [(v.gate, v.passed) for v in first]  # the same verdicts
     for name in ("encoder", "actor"):  # from counts that agree within the spread
         first, second = lean[name]["median"], again["precisions"]["int8"][name]["median"]

@@ -1,6 +1,7 @@
 """Gate verdicts against hand-built figures: thresholds, the real-time budget from the estimated Pi 4
-band and measured communication, the champion-relative gates, medians over runs, too few runs; and
-that emulated milliseconds are recorded but never decide a verdict."""
+band and measured communication, the champion-relative gates, too few runs; the figures read from
+the stage metrics (one value per quantity); the verdict rebuilt from recorded metrics, never from a
+recorded pass flag; and that emulated milliseconds are recorded but never decide a verdict."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ import math
 import pytest
 
 from edgedrive.config import GatesConfig
-from edgedrive.gates import Champion, champion_from_tags, check, gate_markdown, informational, verdicts
+from edgedrive.figures import Figure, version_figures
+from edgedrive.gates import (ABSOLUTE, Champion, check, gate_markdown, gate_metrics, informational, verdicts,
+                             verdicts_from_metrics)
 
 GATES = GatesConfig(
     int8_rmse_max=0.005,
@@ -24,45 +27,62 @@ GATES = GatesConfig(
 CHAMPION = Champion("4", insns_per_frame=6_000_000.0, rmse_vs_fp32=0.004, distance_ratio=0.995)
 
 
-def figures(rmse=0.003, insns=6_100_000.0, pessimistic_ms=20.0, comm=(0.3, 0.4, 0.5), ratio=0.99, edge_ms=80.0,
+def metrics(rmse=0.003, insns=6_100_000.0, pessimistic_ms=20.0, comm=(0.3, 0.4, 0.5), ratio=0.99, edge_ms=80.0,
             loop=(120.0, 125.0, 500.0)):
-    edge_eval = {
-        "label": "emulated",
-        "precisions": {
-            "int8": {
-                "rmse_mean": rmse,
-                "rmse_per_episode": [rmse] * 3,
-                "edge_ms_per_frame": {"median": edge_ms, "n": 3},
-            }
-        },
-    }
-    edge_count = {
-        "processes": 3,
-        "precisions": {"int8": {"insns_per_frame": insns, "pi4_ms": {"optimistic": pessimistic_ms / 4, "pessimistic": pessimistic_ms}}},
-    }
-    pil = {
-        "per_episode_median_ms": {"loop": list(loop), "comm": list(comm)},
-        "distance_ratio": ratio,
-        "episodes": [{}, {}, {}],
-    }
-    return edge_eval, edge_count, pil
+    """edge_eval, edge_count, pil and generate_dataset metrics as the stages write them (the keys read)."""
+    edge_eval = {"label": "emulated", "frames": 300, "precisions": {"int8": {
+        "rmse_mean": rmse, "rmse_per_episode": [rmse] * 3,
+        "host_ms_per_frame": {"median": 0.4, "n": 3}, "edge_ms_per_frame": {"median": edge_ms, "n": 3}}}}
+    edge_count = {"processes": 3, "frames": 20, "clock_ghz": 1.5, "precisions": {"int8": {
+        "insns_per_frame": insns, "encoder": {"median": insns * 0.9}, "actor": {"median": insns * 0.1},
+        "cpi": {"optimistic": 0.73, "pessimistic": 2.87},
+        "pi4_ms": {"optimistic": pessimistic_ms / 4, "pessimistic": pessimistic_ms}}}}
+    pil = {"precision": "int8", "per_episode_median_ms": {"loop": list(loop), "comm": list(comm)}, "distance_ratio": ratio,
+           "episodes": [{}, {}, {}], "mean": {"distance_m": 495.0, "reward": 300.0}}
+    host = {"episodes": [{}] * 3, "mean": {"distance_m": 500.0, "reward": 301.0}}
+    return edge_eval, edge_count, pil, host
+
+
+def figures(**change) -> dict[str, Figure]:
+    return version_figures("int8", *metrics(**change))
 
 
 def by_gate(results):
     return {v.gate: v for v in results}
 
 
+def test_figures_read_each_quantity_once():
+    f = figures()
+    step = f["pi4_estimated.step_ms_pessimistic"]
+    assert step.value == pytest.approx(20.0 + 0.4)  # pessimistic compute + the median episode's communication
+    assert step.runs == 3
+    assert f["pil_emulated.comm_ms"].value == 0.4 and f["pil_emulated.loop_ms"].value == 125.0
+    assert f["emulated.insns_per_frame"].shown() == "6,100,000"
+    assert {k.split(".")[0] for k in f} == {"emulated", "host", "pil_emulated", "pi4_estimated"}  # every figure labelled
+    assert "host.distance_m" not in f  # the host's closed loop is fp32's figure
+
+
+def test_the_pil_figures_belong_to_the_precision_pil_drove():
+    edge_eval, edge_count, pil, host = metrics()
+    for table in (edge_eval, edge_count):
+        table["precisions"]["fp32"] = table["precisions"]["int8"]
+    fp32 = version_figures("fp32", edge_eval, edge_count, pil, host)
+    assert "pil_emulated.distance_ratio" not in fp32 and "pi4_estimated.step_ms_pessimistic" not in fp32
+    assert fp32["host.distance_m"].value == 500.0
+
+
 def test_without_a_champion_only_the_absolute_gates_apply():
-    results = by_gate(verdicts(GATES, *figures()))
-    assert set(results) == {"int8_rmse", "pi4_step_ms_pessimistic", "distance_ratio"}
+    results = by_gate(verdicts(GATES, figures()))
+    assert tuple(results) == ABSOLUTE
     assert all(v.passed for v in results.values())
     step = results["pi4_step_ms_pessimistic"]
-    assert step.value == pytest.approx(20.0 + 0.4)  # pessimistic compute + the median run's communication
-    assert step.threshold == pytest.approx(100.0)  # 200 ms period x (1 - 0.5)
+    assert step.value == pytest.approx(20.4) and step.threshold == pytest.approx(100.0)  # 200 ms x (1 - 0.5)
+    assert step.margin == pytest.approx(79.6)
+    assert results["distance_ratio"].margin == pytest.approx(0.01)  # >=: value - threshold
 
 
 def test_with_a_champion_the_relative_gates_apply():
-    results = by_gate(verdicts(GATES, *figures(), CHAMPION))
+    results = by_gate(verdicts(GATES, figures(), CHAMPION))
     assert {"insns_vs_champion", "rmse_vs_champion", "distance_ratio_vs_champion"} <= set(results)
     assert all(v.passed for v in results.values())
     assert results["insns_vs_champion"].threshold == pytest.approx(6_180_000.0)
@@ -82,7 +102,7 @@ def test_with_a_champion_the_relative_gates_apply():
     ],
 )
 def test_each_absolute_gate_fails_on_its_own(change, gate):
-    results = by_gate(verdicts(GATES, *figures(**change)))
+    results = by_gate(verdicts(GATES, figures(**change)))
     assert not results[gate].passed
     assert all(v.passed for name, v in results.items() if name != gate)
 
@@ -96,39 +116,63 @@ def test_each_absolute_gate_fails_on_its_own(change, gate):
     ],
 )
 def test_each_champion_gate_fails_on_its_own(change, gate):
-    results = by_gate(verdicts(GATES, *figures(**change), CHAMPION))
+    results = by_gate(verdicts(GATES, figures(**change), CHAMPION))
     failed = {name for name, v in results.items() if not v.passed}
     assert failed == ({gate} if gate else set())
 
 
 def test_rmse_worse_than_the_champion_fails_inside_the_absolute_gate():
     champion = Champion("2", 6e6, rmse_vs_fp32=0.002, distance_ratio=0.99)
-    results = by_gate(verdicts(GATES, *figures(rmse=0.0031), champion))
+    results = by_gate(verdicts(GATES, figures(rmse=0.0031), champion))
     assert results["int8_rmse"].passed and not results["rmse_vs_champion"].passed
 
 
-def test_a_champion_without_counts_fails_closed():
-    champion = champion_from_tags("1", {"rmse_vs_fp32": "0.004", "distance_ratio": "0.99"})  # registered before counting
-    assert math.isnan(champion.insns_per_frame)
-    results = by_gate(verdicts(GATES, *figures(), champion))
-    assert not results["insns_vs_champion"].passed
-    assert results["rmse_vs_champion"].passed
+def test_a_champion_that_does_not_verify_fails_every_comparison():
+    champion = Champion("1", math.nan, math.nan, math.nan, "does not verify: int8_rmse FAIL")
+    results = by_gate(verdicts(GATES, figures(), champion))
+    relative = [v for v in results.values() if v.gate.endswith("_vs_champion")]
+    assert len(relative) == 3 and not any(v.passed for v in relative)
+    assert "does not verify" in relative[0].note
+
+
+def test_the_verdict_is_rebuilt_from_recorded_figures_and_thresholds():
+    f = figures()
+    results = verdicts(GATES, f, CHAMPION)
+    recorded = {**{k: x.value for k, x in f.items()}, **gate_metrics(results)}
+    assert recorded["gates_passed"] == 1.0
+    rebuilt = verdicts_from_metrics(recorded)
+    def bare(vs):
+        return [{**v.record(), "note": ""} for v in vs]
+
+    assert bare(rebuilt) == bare(results)  # the same verdicts (the notes are not recorded)
+    # a pass flag says nothing: the figure decides
+    worse = {**recorded, "emulated.rmse_vs_fp32": 0.009, "gate.int8_rmse.passed": 1.0, "gates_passed": 1.0}
+    assert not by_gate(verdicts_from_metrics(worse))["int8_rmse"].passed
+    # a missing absolute gate is a failed one, and so is a missing figure
+    missing = {k: v for k, v in recorded.items() if not k.startswith("gate.distance_ratio.")}
+    assert not by_gate(verdicts_from_metrics(missing))["distance_ratio"].passed
+    no_figure = {k: v for k, v in recorded.items() if k != "pil_emulated.distance_ratio"}
+    assert not by_gate(verdicts_from_metrics(no_figure))["distance_ratio"].passed
+    # too few runs recorded is a failure too
+    few = {**recorded, "gate.pi4_step_ms_pessimistic.runs": 2.0}
+    assert not by_gate(verdicts_from_metrics(few))["pi4_step_ms_pessimistic"].passed
 
 
 def test_emulated_milliseconds_are_recorded_not_gated():
     slow = figures(edge_ms=5000.0, loop=(4000.0, 4100.0, 4200.0))
-    assert all(v.passed for v in verdicts(GATES, *slow))
-    info = informational(slow[0], slow[2])
-    assert info["inference_ms"] == 5000.0 and info["loop_ms"] == 4100.0 and info["comm_ms"] == 0.4
-    assert "not gated" in info["label"]
+    assert all(v.passed for v in verdicts(GATES, slow))
+    info = informational(slow)
+    assert info["emulated.inference_ms"] == 5000.0 and info["pil_emulated.loop_ms"] == 4100.0
+    assert info["pil_emulated.comm_ms"] == 0.4 and "not a Pi" in info["label"]
 
 
 def test_check_boundaries_nan_and_report():
-    assert check("x", 1.0, "<=", 1.0, 3, 3).passed
-    assert not check("x", 1.0, ">=", 1.01, 3, 3).passed
-    assert not check("x", 1.0, "<=", float("nan"), 3, 3).passed
-    assert not check("x", float("nan"), ">=", 0.0, 3, 3).passed
-    md = gate_markdown(verdicts(GATES, *figures(ratio=0.5)))
-    assert "| distance_ratio | 0.5 | >= 0.98 | 3 | FAIL |" in md
+    assert check("int8_rmse", 1.0, 1.0, 3, 3).passed
+    assert not check("distance_ratio", 1.0, 1.01, 3, 3).passed
+    assert not check("int8_rmse", 1.0, float("nan"), 3, 3).passed
+    assert not check("distance_ratio", float("nan"), 0.0, 3, 3).passed
+    md = gate_markdown(verdicts(GATES, figures(ratio=0.5)), None, figures(ratio=0.5))
+    assert "**Verdict: FAIL** (2 of 3 gates pass)" in md
+    assert "| distance_ratio | `pil_emulated.distance_ratio` | PIL loop, emulated Pi | 0.5 | >= 0.98 | -0.48 | 3 (min 1) | FAIL |" in md
     assert "no champion in the registry" in md
-    assert "Gated against: champion version 4." in gate_markdown(verdicts(GATES, *figures(), CHAMPION), CHAMPION)
+    assert "Gated against: champion version 4." in gate_markdown(verdicts(GATES, figures(), CHAMPION), CHAMPION)

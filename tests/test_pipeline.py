@@ -109,13 +109,27 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
 
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{smoke_repo / 'mlflow.db'}")
     exp = client.get_experiment_by_name("edgedrive")
-    runs = client.search_runs([exp.experiment_id])
+    every = client.search_runs([exp.experiment_id])
+    runs = [r for r in every if r.data.tags.get("edgedrive.kind") == "stage"]
     by_stage = {r.data.tags["stage"]: r for r in runs if "seed_study" not in r.data.tags}
     assert STAGES <= set(by_stage) <= STAGES | SEED_STAGES
     for run in runs:
         assert run.data.tags["git_commit"]
         assert run.data.params["ppo.clip_epsilon"] == "0.2"
         assert run.data.params["experiment_name"] == "smoke"
+    # one dvc repro = one pipeline run: its stages are children of one parent run, named for it
+    keys = {by_stage[s].data.tags["edgedrive.pipeline_run"] for s in STAGES}
+    assert len(keys) == 1, keys
+    (key,) = keys
+    (parent,) = [r for r in every if r.data.tags.get("edgedrive.kind") == "pipeline" and r.data.tags["edgedrive.pipeline_run"] == key]
+    assert parent.info.run_name == f"pipeline · {key}"
+    for stage in STAGES:
+        assert by_stage[stage].info.run_name == f"{stage} · {key}"
+        assert by_stage[stage].data.tags["mlflow.parentRunId"] == parent.info.run_id
+    # the gate's registrations are nested under the gate run
+    registrations = [r for r in every if r.data.tags.get("mlflow.parentRunId") == by_stage["gate"].info.run_id]
+    assert sorted(r.data.tags["edgedrive.precision"] for r in registrations) == ["fp16", "fp32", "int8"]
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
     vae_epochs = client.get_metric_history(by_stage["train_vae"].info.run_id, "val_loss")
     assert [m.step for m in vae_epochs] == [1, 2] or [m.step for m in vae_epochs] == [0, 1]
     ppo_run = by_stage["train_ppo"].info.run_id

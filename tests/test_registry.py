@@ -1,6 +1,10 @@
-"""A real `mlflow server` (lean settings) as the tracking server: the gate stage registers every precision's
-bundle there, and its REST API shows each version's metrics, hashes and gate verdicts; promote refuses a
-version whose gates failed."""
+"""A real `mlflow server` (lean settings) as the tracking server and the smoke pipeline's gate stage
+registering there: each precision is an MLflow model (signature, ONNX artifacts, figures as metrics,
+the gate table as description); ``mlflow.pyfunc.load_model`` acts on a frame in a fresh process; the
+version page in headless Chromium shows the verdict, the gate table and the figures, and the alias
+after ``promote``; ``promote`` and ``deploy`` recompute the verdict and refuse the bypasses (an alias
+set on a failed version through the REST API, a ``gates_passed`` tag edited to true, a copied
+version, a metric rewritten after the gate); the next gate compares with the champion."""
 
 from __future__ import annotations
 
@@ -15,11 +19,17 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
 
 from conftest import _run
 
 pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+FIGURES = ("emulated.rmse_vs_fp32", "host.inference_ms", "emulated.inference_ms", "emulated.insns_per_frame",
+           "emulated.encoder_insns_per_frame", "emulated.actor_insns_per_frame", "pi4_estimated.ms_optimistic",
+           "pi4_estimated.ms_pessimistic", "bundle.size_bytes")
 
 
 def _free_port() -> int:
@@ -74,73 +84,210 @@ def _post(url: str, path: str, body: dict) -> dict:
         return json.loads(r.read())
 
 
+def _alias(url: str, precision: str, alias: str) -> dict:
+    return _get(url, "/api/2.0/mlflow/registered-models/alias", name=f"edgedrive-{precision}", alias=alias)["model_version"]
+
+
+def _cli(repo: Path, url: str, *args: str):
+    return _run([sys.executable, "-m", "edgedrive", *args, "--tracking-uri", url], cwd=repo, timeout=300)
+
+
+def _gate(repo: Path, url: str):
+    return _run([sys.executable, "pipeline/gate.py"], cwd=repo, env={**os.environ, "MLFLOW_TRACKING_URI": url}, timeout=300)
+
+
 @pytest.fixture(scope="module")
 def gated_on_server(smoke_repo, mlflow_server, tmp_path_factory):
     repo = tmp_path_factory.mktemp("gate-on-server") / "repo"
     shutil.copytree(smoke_repo, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns"))
-    env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_server}
-    proc = _run([sys.executable, "pipeline/gate.py"], cwd=repo, env=env, timeout=300)
-    return repo, proc
-
-
-def test_versions_carry_metrics_hashes_and_verdicts(gated_on_server, mlflow_server):
-    repo, proc = gated_on_server
+    proc = _gate(repo, mlflow_server)
     gate = json.loads((repo / "metrics/gate.json").read_text())
-    assert proc.returncode == (0 if gate["passed"] else 1), proc.stderr[-2000:]
+    assert proc.returncode == 0 and gate["passed"], proc.stderr[-2000:]  # the smoke candidate passes its gates
+    return repo
+
+
+def test_versions_are_mlflow_models_with_figures_as_metrics(gated_on_server, mlflow_server):
+    import mlflow
+
+    repo = gated_on_server
+    gate = json.loads((repo / "metrics/gate.json").read_text())
+    mlflow.set_tracking_uri(mlflow_server)  # get_model_info resolves models:/ URIs there (conftest restores it)
+    client = mlflow.MlflowClient(tracking_uri=mlflow_server)
+    counted = json.loads((repo / "metrics/edge_count.json").read_text())["precisions"]
     for precision in ("fp32", "fp16", "int8"):
-        mv = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name=f"edgedrive-{precision}", alias="candidate")
-        tags = {t["key"]: t["value"] for t in mv["model_version"]["tags"]}
-        for key in ("rmse_vs_fp32", "inference_ms_host", "inference_ms_emulated", "size_bytes", "sha256.encoder.onnx",
-                    "sha256.actor.onnx", "encoder_insns_per_frame", "actor_insns_per_frame", "insns_per_frame",
-                    "pi4_ms_estimated_optimistic", "pi4_ms_estimated_pessimistic", "pi4_label", "insns_label"):
-            assert key in tags, (precision, key)
-        counted = json.loads((repo / "metrics/edge_count.json").read_text())["precisions"][precision]
-        assert int(tags["insns_per_frame"]) == round(counted["insns_per_frame"])  # the count measured in this run
-        assert float(tags["pi4_ms_estimated_optimistic"]) <= float(tags["pi4_ms_estimated_pessimistic"])
-        manifest = json.loads((repo / f"models/onnx/{precision}/manifest.json").read_text())
-        assert tags["sha256.encoder.onnx"] == manifest["files"]["encoder.onnx"]["sha256"]
-    int8 = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="candidate")["model_version"]
-    tags = {t["key"]: t["value"] for t in int8["tags"]}
-    for key in ("loop_latency_ms", "comm_ms", "distance_m", "reward", "distance_ratio", "gates_passed"):
-        assert key in tags, key
-    assert tags["gated_against"] == "no champion: absolute thresholds only"  # a fresh registry
-    assert {f"gate.{v['gate']}" for v in gate["verdicts"]} <= set(tags)
-    assert tags["gates_passed"] == str(gate["passed"]).lower()
-    run = _get(mlflow_server, "/api/2.0/mlflow/runs/get", run_id=int8["run_id"])["run"]
-    metrics = {m["key"]: m["value"] for m in run["data"]["metrics"]}
-    for v in gate["verdicts"]:
-        assert metrics[f"gate/{v['gate']}"] == pytest.approx(v["value"])
+        mv = _alias(mlflow_server, precision, "candidate")
+        assert gate["registered"][f"edgedrive-{precision}"] == mv["version"]
+        assert mv["source"].startswith("models:/m-")  # an MLflow 3 logged model
+        model = client.get_logged_model(mv["source"].removeprefix("models:/"))
+        metrics = {m.key: m.value for m in model.metrics}
+        assert set(FIGURES) <= set(metrics), (precision, sorted(metrics))
+        assert metrics["emulated.insns_per_frame"] == pytest.approx(counted[precision]["insns_per_frame"])  # this run's count
+        assert metrics["pi4_estimated.ms_optimistic"] <= metrics["pi4_estimated.ms_pessimistic"]
+        info = mlflow.models.get_model_info(f"models:/edgedrive-{precision}/{mv['version']}")
+        inputs = {spec.name: (spec.type.name, spec.shape) for spec in info.signature.inputs.inputs}
+        assert inputs == {"pixels": ("uint8", (-1, 80, 160, 3)), "nav": ("float32", (-1, 5))}
+        assert [(s.name, s.shape) for s in info.signature.outputs.inputs] == [("action_mean", (-1, 2))]
+        files = {a.path for a in mlflow.artifacts.list_artifacts(f"models:/edgedrive-{precision}/{mv['version']}/artifacts",
+                                                                   tracking_uri=mlflow_server)}
+        assert {"artifacts/encoder.onnx", "artifacts/actor.onnx", "artifacts/manifest.json"} <= files
+        if precision == "int8":
+            for v in gate["verdicts"]:  # one figure per quantity: the metric is the value the gate judged
+                assert metrics[v["figure"]] == pytest.approx(v["value"]), v["gate"]
+                assert metrics[f"gate.{v['gate']}.threshold"] == pytest.approx(v["threshold"])
+            assert metrics["gates_passed"] == 1.0
+            assert mv["description"].startswith("**Verdict: PASS** (3 of 3 gates pass)")
+            assert "| int8_rmse | `emulated.rmse_vs_fp32` | emulated Pi (qemu) |" in mv["description"]
+        else:
+            assert not any(k.startswith("gate") for k in metrics)  # int8's gates are not theirs
+            assert mv["description"].startswith(f"**Not gated**: {precision}")
+    runs = client.search_runs([client.get_experiment_by_name("edgedrive").experiment_id], "tags.stage = 'gate'")
+    gate_run = next(r for r in runs if r.data.tags.get("edgedrive.kind") == "stage")
+    assert "versions.md" in {a.path for a in client.list_artifacts(gate_run.info.run_id)}
 
 
-def test_promote_follows_the_gates(gated_on_server, mlflow_server):
-    repo, _ = gated_on_server
-    passed = json.loads((repo / "metrics/gate.json").read_text())["passed"]
-    int8 = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="candidate")["model_version"]
-    version = int8["version"]
-    promote = [sys.executable, "-m", "edgedrive", "promote", version, "--tracking-uri", mlflow_server]
-    first = _run(promote, cwd=repo)
-    assert first.returncode == (0 if passed else 1), first.stderr
-    if passed:
-        champion = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="champion")
-        assert champion["model_version"]["version"] == version
-    # a version whose gates failed is refused, whatever else it carries
-    _post(mlflow_server, "/api/2.0/mlflow/model-versions/set-tag", {"name": "edgedrive-int8", "version": version, "key": "gates_passed", "value": "false"})
-    refused = _run(promote, cwd=repo)
-    assert refused.returncode == 1 and "refusing" in refused.stderr
+def test_pyfunc_loads_and_acts_on_a_frame_in_a_fresh_process(gated_on_server, mlflow_server, tmp_path):
+    """Without this checkout's src/ on the path: the registered model carries the code it runs."""
+    repo = gated_on_server
+    shard = sorted((repo / "data/eval").glob("*.npz"))[0]
+    with np.load(shard) as episode:
+        pixels, nav = episode["pixels"][:4], episode["nav"][:4].astype(np.float32)
+    np.savez(tmp_path / "frames.npz", pixels=pixels, nav=nav)
+    script = ("import sys, numpy as np, mlflow; f = np.load(sys.argv[1]);"
+              "m = mlflow.pyfunc.load_model('models:/edgedrive-int8@candidate');"
+              "np.save(sys.argv[2], m.predict({'pixels': f['pixels'], 'nav': f['nav']}));"
+              "print('edgedrive' in sys.modules and sys.modules['edgedrive'].__file__)")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["MLFLOW_TRACKING_URI"] = mlflow_server
+    proc = _run([sys.executable, "-c", script, str(tmp_path / "frames.npz"), str(tmp_path / "out.npy")], cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert str(ROOT / "src") not in proc.stdout  # the model's own copy of the code, not this checkout's
+    from edgedrive.edge.models import load_policy_pair
+
+    manifest = json.loads((repo / "models/onnx/int8/manifest.json").read_text())["files"]
+    bundle = repo / "models/onnx/int8"
+    policy = load_policy_pair(bundle / "encoder.onnx", manifest["encoder.onnx"]["sha256"], bundle / "actor.onnx",
+                              manifest["actor.onnx"]["sha256"])
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), policy.means(pixels, nav))  # what the edge computes
+
+
+def test_the_version_page_shows_the_verdict_and_after_promote_the_champion(gated_on_server, mlflow_server, tmp_path):
+    """Headless Chromium on the MLflow UI: what a person sees."""
+    from edgedrive.registry_page import browser, page_text, version_url
+
+    repo = gated_on_server
+    version = _alias(mlflow_server, "int8", "candidate")["version"]
+    url = version_url(mlflow_server, "edgedrive-int8", version)
+    with browser() as driver:
+        text = page_text(driver, url, "Verdict: PASS")
+        for shown in ("3 of 3 gates pass", "int8_rmse", "pi4_step_ms_pessimistic", "distance_ratio", "threshold", "margin",
+                      "emulated.rmse_vs_fp32", "pi4_estimated.ms_pessimistic", "emulated.insns_per_frame",
+                      "estimated Pi 4", "@ candidate"):
+            assert shown in text, shown
+        assert "@ champion" not in text
+        promoted = _cli(repo, mlflow_server, "promote", version)
+        assert promoted.returncode == 0, promoted.stderr
+        text = page_text(driver, url, "@ champion", reload=True)
+        assert "@ champion" in text
+        experiment = _get(mlflow_server, "/api/2.0/mlflow/experiments/get-by-name", experiment_name="edgedrive")["experiment"]
+        runs = page_text(driver, f"{mlflow_server}/#/experiments/{experiment['experiment_id']}?workflowType=machine_learning",
+                         "pipeline · ")
+        assert "Send your first trace" not in runs  # the runs, not the GenAI start page
+        driver.save_screenshot(str(tmp_path / "runs.png"))
 
 
 def test_the_next_gate_compares_with_the_champion(gated_on_server, mlflow_server):
     """After a promotion, the gate reads that champion from the registry: the same bundle and metrics
     gated again meet the champion-relative gates, and the verdicts name the champion."""
-    repo, _ = gated_on_server
-    champion = _get(mlflow_server, "/api/2.0/mlflow/registered-models/alias", name="edgedrive-int8", alias="champion")
-    version = champion["model_version"]["version"]  # promoted by test_promote_follows_the_gates
-    env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_server}
-    proc = _run([sys.executable, "pipeline/gate.py"], cwd=repo, env=env, timeout=300)
+    repo = gated_on_server
+    version = _alias(mlflow_server, "int8", "champion")["version"]  # promoted by the browser test
+    proc = _gate(repo, mlflow_server)
     gate = json.loads((repo / "metrics/gate.json").read_text())
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert gate["champion"]["version"] == version
+    assert gate["champion"]["version"] == version and gate["champion"]["problem"] == ""
     relative = {v["gate"]: v for v in gate["verdicts"] if v["gate"].endswith("_vs_champion")}
     assert set(relative) == {"insns_vs_champion", "rmse_vs_champion", "distance_ratio_vs_champion"}
     assert all(v["passed"] for v in relative.values())
     assert f"Gated against: champion version {version}." in (repo / "reports/gate.md").read_text()
+
+
+def test_deploy_writes_the_champions_checked_bundle(gated_on_server, mlflow_server, tmp_path):
+    repo = gated_on_server
+    out = tmp_path / "deployed"
+    proc = _cli(repo, mlflow_server, "deploy", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    champion = _alias(mlflow_server, "int8", "champion")["version"]
+    deployed = json.loads((out / "deployed.json").read_text())
+    assert deployed["version"] == champion and len(deployed["verdicts"]) == 3
+    for name in ("encoder.onnx", "actor.onnx", "manifest.json"):
+        assert (out / name).read_bytes() == (repo / "models/onnx/int8" / name).read_bytes()
+    assert _cli(repo, mlflow_server, "deploy", "--model", "models:/edgedrive-fp32@candidate", "--out", str(tmp_path / "x")).returncode == 1
+
+
+@pytest.fixture(scope="module")
+def failed_version(gated_on_server, mlflow_server, tmp_path_factory):
+    """The same candidate gated on a threshold it cannot meet: a version registered as failed."""
+    repo = tmp_path_factory.mktemp("gate-strict") / "repo"
+    shutil.copytree(gated_on_server, repo)
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["gates"]["int8_rmse_max"] = 1e-9
+    params["quantize"]["rmse_budget"] = 1e-10  # the config requires the search's budget within the gate
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    proc = _gate(repo, mlflow_server)
+    assert proc.returncode == 1 and "gates failed: int8_rmse" in proc.stderr, proc.stderr[-2000:]
+    return repo, json.loads((repo / "metrics/gate.json").read_text())["registered"]["edgedrive-int8"]
+
+
+def test_an_alias_set_on_a_failed_version_is_refused_by_deploy(failed_version, mlflow_server, tmp_path):
+    repo, version = failed_version
+    _post(mlflow_server, "/api/2.0/mlflow/registered-models/alias", {"name": "edgedrive-int8", "alias": "champion", "version": version})
+    assert _alias(mlflow_server, "int8", "champion")["version"] == version  # the registry took it: nothing stops the UI
+    out = tmp_path / "deployed"
+    refused = _cli(repo, mlflow_server, "deploy", "--out", str(out))
+    assert refused.returncode == 1 and "refusing to deploy" in refused.stderr and "int8_rmse" in refused.stderr, refused.stderr
+    assert not out.exists()
+    table = _cli(repo, mlflow_server, "versions")
+    assert table.returncode == 0, table.stderr
+    row = next(line for line in table.stdout.splitlines() if line.startswith(f"| edgedrive-int8 | {version} |"))
+    assert "@champion" in row and "FAIL" in row and "is champion (does not verify)" in row
+    assert "| edgedrive-fp32 |" in table.stdout and "not gated" in table.stdout
+    # a gate run against a champion that does not verify fails its comparisons instead of trusting it
+    proc = _gate(repo, mlflow_server)
+    gate = json.loads((repo / "metrics/gate.json").read_text())
+    assert proc.returncode == 1 and "does not verify" in gate["champion"]["problem"]
+    assert not any(v["passed"] for v in gate["verdicts"] if v["gate"].endswith("_vs_champion"))
+
+
+def test_an_edited_gates_passed_tag_or_a_copied_version_is_refused_by_promote(failed_version, mlflow_server):
+    import mlflow
+
+    repo, version = failed_version
+    _post(mlflow_server, "/api/2.0/mlflow/model-versions/set-tag",
+          {"name": "edgedrive-int8", "version": version, "key": "gates_passed", "value": "true"})
+    refused = _cli(repo, mlflow_server, "promote", version)
+    assert refused.returncode == 1 and "refusing to promote" in refused.stderr and "int8_rmse" in refused.stderr
+    assert "tags are display only" in refused.stderr
+    # MLflow's "Promote model" button copies a version: the copy keeps its run, so its verdict too
+    client = mlflow.MlflowClient(tracking_uri=mlflow_server)
+    copy = client.copy_model_version(f"models:/edgedrive-int8/{version}", "edgedrive-int8")
+    refused = _cli(repo, mlflow_server, "promote", str(copy.version))
+    assert refused.returncode == 1 and "int8_rmse" in refused.stderr, refused.stderr
+
+
+def test_a_metric_rewritten_after_the_gate_is_refused(gated_on_server, mlflow_server):
+    repo = gated_on_server
+    version = json.loads((repo / "metrics/gate.json").read_text())["registered"]["edgedrive-int8"]  # passed
+    mv = _get(mlflow_server, "/api/2.0/mlflow/model-versions/get", name="edgedrive-int8", version=version)["model_version"]
+    assert _cli(repo, mlflow_server, "promote", mv["version"]).returncode == 0
+    _post(mlflow_server, "/api/2.0/mlflow/runs/log-metric", {"run_id": mv["run_id"], "key": "emulated.rmse_vs_fp32",
+                                                             "value": 0.0, "timestamp": int(time.time() * 1000), "step": 1})
+    refused = _cli(repo, mlflow_server, "promote", mv["version"])
+    assert refused.returncode == 1 and "written more than once" in refused.stderr, refused.stderr
+
+
+def test_scripts_dev_ui_links_open_the_runs_and_the_models(gated_on_server, mlflow_server):
+    from edgedrive.ui_links import links
+
+    lines = links(mlflow_server, 5000)
+    experiment = _get(mlflow_server, "/api/2.0/mlflow/experiments/get-by-name", experiment_name="edgedrive")["experiment"]
+    assert f"http://127.0.0.1:5000/#/experiments/{experiment['experiment_id']}?workflowType=machine_learning" in lines[0]
+    assert any(line.endswith("/#/models/edgedrive-int8") for line in lines)

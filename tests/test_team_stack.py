@@ -125,7 +125,7 @@ def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow
     experiment = client.get_experiment_by_name("edgedrive")
     assert experiment is not None
     runs = client.search_runs([experiment.experiment_id])
-    by_stage = {r.data.tags.get("stage"): r for r in runs}
+    by_stage = {r.data.tags.get("stage"): r for r in runs if r.data.tags.get("edgedrive.kind") == "stage"}
     assert set(STAGES) <= set(by_stage), sorted(by_stage)
     assert all(by_stage[s].info.status == "FINISHED" for s in STAGES)
     assert by_stage["train_vae"].data.metrics["val_mse_per_pixel"] > 0
@@ -140,10 +140,13 @@ def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow
     stored = list(Path(mlflow_server["artifacts"]).rglob("vae_reconstructions.png"))
     assert len(stored) == 1 and stored[0].read_bytes() == got.read_bytes()
 
-    # the gate registered a version of each precision in the server's registry
+    # the gate registered a version of each precision in the server's registry, each from a run nested
+    # under the gate run, its ONNX files in the server's artifact storage
     for precision in ("fp32", "fp16", "int8"):
         versions = client.search_model_versions(f"name = 'edgedrive-{precision}'")
-        assert len(versions) == 1 and versions[0].run_id == by_stage["gate"].info.run_id
+        assert len(versions) == 1
+        registration = client.get_run(versions[0].run_id)
+        assert registration.data.tags["mlflow.parentRunId"] == by_stage["gate"].info.run_id
 
     # nothing went to a local store: no SQLite file, no mlruns folder in the repository
     assert not (repo / "mlflow.db").exists() and not (repo / "mlruns").exists()

@@ -2,7 +2,9 @@
 
   compose [OVERRIDES...] [--out params.yaml]   compose conf/ with Hydra into params.yaml
   bench [ARGS...]                              simulator and training throughput (see edgedrive.bench)
-  promote VERSION [--precision int8]           alias "champion" on a registered version whose gates passed
+  promote VERSION [--precision int8]           alias "champion" on a version whose recomputed verdict passes
+  deploy [--model URI] [--out DIR]             the bundle of a registered version (default @champion), checked
+  versions                                     every registered version side by side
 """
 
 from __future__ import annotations
@@ -20,10 +22,17 @@ def main(argv: list[str] | None = None) -> int:
     comp.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=smoke ppo.lr=3e-4")
     comp.add_argument("--out", default="params.yaml")
     sub.add_parser("bench", help="throughput benchmark", add_help=False)
-    prom = sub.add_parser("promote", help="set alias champion on a model version whose gates passed")
+    uri_help = "default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml"
+    prom = sub.add_parser("promote", help="set alias champion on a model version whose recomputed verdict passes")
     prom.add_argument("version")
     prom.add_argument("--precision", default="int8", choices=["fp32", "fp16", "int8"])
-    prom.add_argument("--tracking-uri", default=None, help="default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml")
+    prom.add_argument("--tracking-uri", default=None, help=uri_help)
+    dep = sub.add_parser("deploy", help="write a registered version's bundle for the edge node, after the same check")
+    dep.add_argument("--model", default="models:/edgedrive-int8@champion", help="models:/NAME@ALIAS or models:/NAME/VERSION")
+    dep.add_argument("--out", default="models/deployed/int8", help="bundle directory the edge node serves (--bundle)")
+    dep.add_argument("--tracking-uri", default=None, help=uri_help)
+    ver = sub.add_parser("versions", help="the registry side by side: verdicts, RMSE, counts, Pi 4 band, vs champion")
+    ver.add_argument("--tracking-uri", default=None, help=uri_help)
     if argv[:1] == ["bench"]:
         from edgedrive.bench import main as bench_main
 
@@ -39,18 +48,30 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print(f"wrote {args.out}")
-    if args.command == "promote":
-        from edgedrive.config import load
-        from edgedrive.gates import promote
-        from edgedrive.stage import StageError
-        from edgedrive.tracking import tracking_uri
+    if args.command in ("promote", "deploy", "versions"):
+        return _registry_command(args)
+    return 0
 
-        uri = args.tracking_uri or tracking_uri(load("params.yaml"))
-        try:
-            print(promote(args.version, args.precision, uri))
-        except StageError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+
+def _registry_command(args) -> int:
+    from edgedrive import registry
+    from edgedrive.config import load
+    from edgedrive.stage import StageError
+    from edgedrive.tracking import tracking_uri
+
+    uri = args.tracking_uri or tracking_uri(load("params.yaml"))
+    try:
+        if args.command == "promote":
+            print(registry.promote(args.version, args.precision, uri))
+        elif args.command == "deploy":
+            print(registry.deploy(args.model, args.out, uri))
+        else:
+            import mlflow
+
+            print(registry.versions_markdown(registry.version_rows(mlflow.MlflowClient(tracking_uri=uri))), end="")
+    except StageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

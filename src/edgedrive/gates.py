@@ -1,190 +1,174 @@
-"""The gate stage: thresholds from conf/gates → verdicts; every precision's bundle registered in the
-MLflow model registry with its metrics (guest instruction counts and the estimated Pi 4 band among
-them), file hashes and verdicts as tags, alias ``candidate``; exit non-zero when a gate fails.
+"""The gates: thresholds from conf/gates against a candidate's figures (:mod:`edgedrive.figures`), and
+the gate stage that records the verdicts and registers the candidate (:mod:`edgedrive.registry`).
 
-The gates read figures the host's load cannot move: the INT8 RMSE, the counts of edge_count, the PIL
-distance ratio, and the pessimistic estimated Pi 4 step (counted compute + measured communication)
+The gates read figures the host's load cannot move: the INT8 RMSE, the guest instruction counts, the
+PIL distance ratio, and the pessimistic estimated Pi 4 step (counted compute + measured communication)
 against the policy period. With a ``champion`` in the registry, the candidate's count, RMSE and
 distance ratio are also compared with the champion's. Emulated milliseconds are recorded beside the
-verdicts, never gated. ``promote`` sets alias ``champion`` and refuses a version whose gates failed.
+verdicts, never gated.
+
+A verdict is recomputed, never trusted: :func:`gate_metrics` records each gate's threshold and run
+counts as metrics beside the figure it reads, and :func:`verdicts_from_metrics` rebuilds the verdicts
+from those numbers (``promote`` and ``deploy`` do, from the registered version's run).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-from edgedrive import atomic, bundle, tracking
+from edgedrive import atomic, tracking
 from edgedrive.config import Config, GatesConfig
+from edgedrive.figures import Figure, version_figures
 from edgedrive.stage import StageError
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "fp16", "int8")
 GATED = "int8"
-MODEL_PREFIX = "edgedrive-"
+"""The precision the PIL stage drives and the gates judge: the one a Pi runs."""
 
 
 class GateFailed(StageError):
-    """At least one gate failed (the versions are registered all the same, tagged as failed)."""
+    """At least one gate failed (the versions are registered all the same, recorded as failed)."""
+
+
+class GateSpec(NamedTuple):
+    figure: str
+    """the figure (edgedrive.figures key) the gate reads"""
+    op: str
+    """"<=" or ">=" """
+
+
+SPECS: dict[str, GateSpec] = {
+    "int8_rmse": GateSpec("emulated.rmse_vs_fp32", "<="),
+    "pi4_step_ms_pessimistic": GateSpec("pi4_estimated.step_ms_pessimistic", "<="),
+    "distance_ratio": GateSpec("pil_emulated.distance_ratio", ">="),
+    "insns_vs_champion": GateSpec("emulated.insns_per_frame", "<="),
+    "rmse_vs_champion": GateSpec("emulated.rmse_vs_fp32", "<="),
+    "distance_ratio_vs_champion": GateSpec("pil_emulated.distance_ratio", ">="),
+}
+ABSOLUTE = ("int8_rmse", "pi4_step_ms_pessimistic", "distance_ratio")
+"""The gates every verdict has, champion or not."""
 
 
 @dataclass(frozen=True)
 class Verdict:
     gate: str
+    figure: str
     value: float
     threshold: float
-    op: str  # "<=" or ">="
+    op: str
     passed: bool
     runs: int
+    min_runs: int
     note: str = ""
+
+    @property
+    def margin(self) -> float:
+        """Headroom to the threshold (negative: by how much it failed)."""
+        return self.threshold - self.value if self.op == "<=" else self.value - self.threshold
 
     def text(self) -> str:
         note = f"; {self.note}" if self.note else ""
         return f"{'pass' if self.passed else 'FAIL'}: {self.value:.6g} {self.op} {self.threshold:.6g} ({self.runs} runs{note})"
 
+    def record(self) -> dict:
+        return {**asdict(self), "margin": self.margin}
 
-def check(gate: str, value: float, op: str, threshold: float, runs: int, min_runs: int, note: str = "") -> Verdict:
+
+def check(gate: str, value: float, threshold: float, runs: int, min_runs: int, note: str = "") -> Verdict:
     """One threshold; too few runs behind a median is a failure, not a pass, and so is a NaN."""
-    ok = value <= threshold if op == "<=" else value >= threshold
-    return Verdict(gate, float(value), float(threshold), op, bool(ok and runs >= min_runs), runs, note)
+    spec = SPECS[gate]
+    ok = value <= threshold if spec.op == "<=" else value >= threshold
+    return Verdict(gate, spec.figure, float(value), float(threshold), spec.op, bool(ok and runs >= min_runs),
+                   int(runs), int(min_runs), note)
 
 
 @dataclass(frozen=True)
 class Champion:
     """What the gates compare a candidate with: the registry's ``champion`` version of the gated
-    precision, as its tags record it (NaN where a tag is missing: a comparison with it fails)."""
+    precision, its figures read from its gate run and its verdict recomputed (``problem`` says why it
+    does not verify: then every comparison with it fails)."""
 
     version: str
     insns_per_frame: float
     rmse_vs_fp32: float
     distance_ratio: float
+    problem: str = ""
 
 
-def champion_from_tags(version: str, tags: dict[str, str]) -> Champion:
-    def number(key: str) -> float:
-        try:
-            return float(tags[key])
-        except (KeyError, ValueError):
-            return float("nan")
-
-    return Champion(version, number("insns_per_frame"), number("rmse_vs_fp32"), number("distance_ratio"))
+COUNT_PROCESSES_MIN = 3
+"""Counted guest processes behind a count compared with the champion's (edge_cost.processes' minimum)."""
 
 
-def read_champion(client, precision: str = GATED) -> Champion | None:
-    """The champion of ``edgedrive-<precision>`` in the registry ``client`` talks to, or None when that
-    model or its alias does not exist yet. Any other registry error propagates: an unreachable
-    registry must not read as "no champion"."""
-    from mlflow.exceptions import MlflowException
+def verdicts(g: GatesConfig, figures: dict[str, Figure], champion: Champion | None = None) -> list[Verdict]:
+    """Every gate of conf/gates against the gated precision's figures: the INT8 RMSE, the pessimistic
+    estimated Pi 4 step against the real-time budget, the distance ratio; with a champion, the count,
+    RMSE and distance ratio relative to its."""
 
-    name = MODEL_PREFIX + precision
-    try:
-        client.get_registered_model(name)
-    except MlflowException as exc:
-        if exc.error_code == "RESOURCE_DOES_NOT_EXIST":
-            return None
-        raise
-    try:
-        mv = client.get_model_version_by_alias(name, "champion")
-    except MlflowException as exc:
-        if exc.error_code in ("RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE") and "alias" in str(exc).lower():
-            return None
-        raise
-    return champion_from_tags(str(mv.version), dict(mv.tags))
+    def gate(name: str, threshold: float, min_runs: int, note: str = "") -> Verdict:
+        f = figures[SPECS[name].figure]
+        return check(name, f.value, threshold, f.runs, min_runs, note)
 
-
-def _median(values: list[float]) -> float:
-    import numpy as np
-
-    return float(np.median(values)) if values else float("inf")
-
-
-def informational(edge_eval: dict, pil: dict) -> dict:
-    """The emulated milliseconds, recorded beside the verdicts and never gated: they measure this host
-    running qemu, and move with its load."""
-    q = edge_eval["precisions"][GATED]
-    per_episode = pil["per_episode_median_ms"]
-    return {
-        "label": f"{edge_eval['label']} wall time: this host under qemu, not a Pi; moves with the host's load; not gated",
-        "inference_ms": q["edge_ms_per_frame"]["median"],
-        "loop_ms": _median(per_episode.get("loop", [])),
-        "comm_ms": _median(per_episode.get("comm", [])),
-    }
-
-
-def verdicts(g: GatesConfig, edge_eval: dict, edge_count: dict, pil: dict, champion: Champion | None = None) -> list[Verdict]:
-    """Every gate of conf/gates against the figures: the INT8 RMSE, the pessimistic estimated Pi 4 step
-    (compute from the counts + the measured communication's median over runs) against the real-time
-    budget, the distance ratio; with a champion, the count, RMSE and distance ratio relative to its."""
-    q = edge_eval["precisions"][GATED]
-    counted = edge_count["precisions"][GATED]
-    comm_runs = pil["per_episode_median_ms"].get("comm", [])
-    step_ms = counted["pi4_ms"]["pessimistic"] + _median(comm_runs)
-    budget = g.policy_period_ms * (1 - g.realtime_margin)
-    episodes = len(pil["episodes"])
     results = [
-        check("int8_rmse", q["rmse_mean"], "<=", g.int8_rmse_max, len(q["rmse_per_episode"]), 1),
-        check("pi4_step_ms_pessimistic", step_ms, "<=", budget, len(comm_runs), g.runs,
-              "estimated Pi 4 compute (pessimistic CPI) + measured communication"),
-        check("distance_ratio", pil["distance_ratio"], ">=", g.distance_ratio_min, episodes, 1),
+        gate("int8_rmse", g.int8_rmse_max, 1),
+        gate("pi4_step_ms_pessimistic", g.policy_period_ms * (1 - g.realtime_margin), g.runs,
+             f"estimated Pi 4 compute (pessimistic CPI) + measured communication within {g.policy_period_ms:g} ms "
+             f"x (1 - {g.realtime_margin:g})"),
+        gate("distance_ratio", g.distance_ratio_min, 1),
     ]
     if champion is not None:
-        against = f"champion version {champion.version}"
+        against = f"champion version {champion.version}" + (f" ({champion.problem})" if champion.problem else "")
         results += [
-            check("insns_vs_champion", counted["insns_per_frame"], "<=",
-                  champion.insns_per_frame * (1 + g.insns_vs_champion_margin), edge_count["processes"], 3, against),
-            check("rmse_vs_champion", q["rmse_mean"], "<=", champion.rmse_vs_fp32 + g.rmse_vs_champion_max_increase,
-                  len(q["rmse_per_episode"]), 1, against),
-            check("distance_ratio_vs_champion", pil["distance_ratio"], ">=",
-                  champion.distance_ratio - g.distance_ratio_vs_champion_max_drop, episodes, 1, against),
+            gate("insns_vs_champion", champion.insns_per_frame * (1 + g.insns_vs_champion_margin), COUNT_PROCESSES_MIN, against),
+            gate("rmse_vs_champion", champion.rmse_vs_fp32 + g.rmse_vs_champion_max_increase, 1, against),
+            gate("distance_ratio_vs_champion", champion.distance_ratio - g.distance_ratio_vs_champion_max_drop, 1, against),
         ]
     return results
 
 
-def version_tags(precision: str, manifest: dict, edge_eval: dict, edge_count: dict, pil: dict, host: dict,
-                 results: list[Verdict], champion: Champion | None = None) -> dict[str, str]:
-    """What a registered version carries: file hashes and sizes, its metrics (counts and the estimated
-    Pi 4 band, labelled), the gate verdicts."""
-    tags = {"precision": precision, "emulated_label": "emulated = qemu arm64 Cortex-A72 on this host, not Pi timings"}
-    size = 0
-    for name, entry in manifest["files"].items():
-        tags[f"sha256.{name}"] = entry["sha256"]
-        tags[f"size_bytes.{name}"] = str(entry["bytes"])
-        size += int(entry["bytes"])
-    tags["size_bytes"] = str(size)
-    e = edge_eval["precisions"][precision]
-    tags["rmse_vs_fp32"] = f"{e['rmse_mean']:.6g}"
-    tags["inference_ms_host"] = f"{e['host_ms_per_frame']['median']:.6g}"
-    tags[f"inference_ms_{edge_eval['label']}"] = f"{e['edge_ms_per_frame']['median']:.6g}"
-    c = edge_count["precisions"][precision]
-    tags["insns_label"] = edge_count["label"]
-    tags["insns_per_frame"] = f"{c['insns_per_frame']:.0f}"
-    tags["encoder_insns_per_frame"] = f"{c['encoder']['median']:.0f}"
-    tags["actor_insns_per_frame"] = f"{c['actor']['median']:.0f}"
-    tags["pi4_label"] = edge_count["pi4_label"]
-    tags["pi4_ms_estimated_optimistic"] = f"{c['pi4_ms']['optimistic']:.4g}"
-    tags["pi4_ms_estimated_pessimistic"] = f"{c['pi4_ms']['pessimistic']:.4g}"
-    if precision == pil["precision"]:
-        lat = pil["latency"]
-        tags["loop_latency_ms"] = f"{lat.get('loop_ms_median', float('nan')):.6g}"
-        tags["comm_ms"] = f"{lat.get('comm_ms_median', float('nan')):.6g}"
-        tags["distance_m"] = f"{pil['mean']['distance_m']:.6g}"
-        tags["reward"] = f"{pil['mean']['reward']:.6g}"
-        tags["distance_ratio"] = f"{pil['distance_ratio']:.6g}"
-    if precision == "fp32":
-        tags["distance_m_host"] = f"{host['mean']['distance_m']:.6g}"
-        tags["reward_host"] = f"{host['mean']['reward']:.6g}"
-    if precision == GATED:
-        for v in results:
-            tags[f"gate.{v.gate}"] = v.text()
-        tags["gates_passed"] = str(all(v.passed for v in results)).lower()
-        tags["gated_against"] = f"champion version {champion.version}" if champion else "no champion: absolute thresholds only"
-    else:
-        tags["gates_passed"] = "not gated"
-    return tags
+def gate_metrics(results: list[Verdict]) -> dict[str, float]:
+    """What the gate run records beside the figures so the verdict can be recomputed: each gate's
+    threshold and run counts (its margin and pass flag for people reading the UI), and the verdict."""
+    metrics: dict[str, float] = {}
+    for v in results:
+        metrics[f"gate.{v.gate}.threshold"] = v.threshold
+        metrics[f"gate.{v.gate}.runs"] = float(v.runs)
+        metrics[f"gate.{v.gate}.min_runs"] = float(v.min_runs)
+        metrics[f"gate.{v.gate}.margin"] = v.margin
+        metrics[f"gate.{v.gate}.passed"] = float(v.passed)
+    metrics["gates_passed"] = float(all(v.passed for v in results))
+    return metrics
+
+
+def verdicts_from_metrics(metrics: dict[str, float]) -> list[Verdict]:
+    """The verdicts rebuilt from recorded figures and thresholds (never from a recorded pass flag): each
+    gate whose threshold is recorded, and a failed verdict for an absolute gate that is missing."""
+    results = []
+    for name, spec in SPECS.items():
+        threshold = metrics.get(f"gate.{name}.threshold")
+        if threshold is None:
+            if name in ABSOLUTE:
+                results.append(Verdict(name, spec.figure, math.nan, math.nan, spec.op, False, 0, 1, "not recorded"))
+            continue
+        value = metrics.get(spec.figure, math.nan)
+        results.append(check(name, value, threshold, int(metrics.get(f"gate.{name}.runs", 0)),
+                             int(metrics.get(f"gate.{name}.min_runs", 1)),
+                             "" if spec.figure in metrics else f"figure {spec.figure} not recorded"))
+    return results
+
+
+def informational(figures: dict[str, Figure]) -> dict:
+    """The emulated milliseconds, recorded beside the verdicts and never gated: they measure this host
+    running qemu, and move with its load."""
+    return {
+        "label": "emulated wall time: this host under qemu, not a Pi; moves with the host's load",
+        **{key: figures[key].value for key in ("emulated.inference_ms", "pil_emulated.loop_ms", "pil_emulated.comm_ms")},
+    }
 
 
 def _read(path: Path, stage: str) -> dict:
@@ -201,77 +185,97 @@ class GateInputs(NamedTuple):
     pil: dict
     host: dict
 
+    def figures(self, precision: str) -> dict[str, Figure]:
+        return version_figures(precision, self.edge_eval, self.edge_count, self.pil, self.host)
+
 
 def read_inputs(cfg: Config) -> GateInputs:
     metrics_dir = Path(cfg.paths.metrics)
-    return GateInputs(
+    inputs = GateInputs(
         _read(metrics_dir / "edge_eval.json", "edge_eval"),
         _read(metrics_dir / "edge_count.json", "edge_count"),
         _read(metrics_dir / "pil.json", "pil"),
         _read(metrics_dir / "generate_dataset.json", "generate_dataset"),
     )
+    if inputs.pil["precision"] != GATED:
+        raise StageError(f"the gates judge {GATED}, but the PIL stage drove {inputs.pil['precision']!r} (pil.precision)")
+    return inputs
 
 
-def write_verdicts(cfg: Config, results: list[Verdict], inputs: GateInputs, champion: Champion | None,
+def against_text(champion: Champion | None) -> str:
+    if champion is None:
+        return "no champion in the registry: absolute thresholds only"
+    return f"champion version {champion.version}" + (f": {champion.problem}" if champion.problem else "")
+
+
+def gate_markdown(results: list[Verdict], champion: Champion | None = None, figures: dict[str, Figure] | None = None) -> str:
+    """The gate table: gate, the figure it reads and where that was measured, value, threshold, margin,
+    runs, verdict."""
+    passed = all(v.passed for v in results)
+    lines = [f"**Verdict: {'PASS' if passed else 'FAIL'}** ({sum(v.passed for v in results)} of {len(results)} gates "
+             f"pass). Gated against: {against_text(champion)}.", "",
+             "| gate | figure | measured on | value | threshold | margin | runs | verdict |", "|---|---|---|---|---|---|---|---|"]
+    for v in results:
+        where = figures[v.figure].where if figures and v.figure in figures else ""
+        lines.append(f"| {v.gate} | `{v.figure}` | {where} | {v.value:.4g} | {v.op} {v.threshold:.4g} | {v.margin:+.3g} | "
+                     f"{v.runs} (min {v.min_runs}) | {'pass' if v.passed else 'FAIL'} |")
+    if figures:
+        info = informational(figures)
+        lines += ["", f"Informational, not gated ({info['label']}): INT8 inference {info['emulated.inference_ms']:.4g} ms "
+                      f"per frame, PIL step {info['pil_emulated.loop_ms']:.4g} ms, communication "
+                      f"{info['pil_emulated.comm_ms']:.4g} ms (medians)."]
+    return "\n".join(lines) + "\n"
+
+
+def write_verdicts(cfg: Config, results: list[Verdict], figures: dict[str, Figure], champion: Champion | None,
                    extra: dict | None = None) -> dict:
     """gate.json and gate.md in ``paths.metrics`` / ``paths.reports``; the report written."""
     report = {
         "passed": all(v.passed for v in results),
-        "verdicts": [asdict(v) for v in results],
+        "verdicts": [v.record() for v in results],
         "champion": asdict(champion) if champion else None,
-        "informational": informational(inputs.edge_eval, inputs.pil),
+        "informational": informational(figures),
         **(extra or {}),
     }
     atomic.write_json(Path(cfg.paths.metrics) / "gate.json", report)
-    atomic.write_text(Path(cfg.paths.reports) / "gate.md", gate_markdown(results, champion, report["informational"]))
+    atomic.write_text(Path(cfg.paths.reports) / "gate.md", gate_markdown(results, champion, figures))
     return report
 
 
-def _log_verdicts(results: list[Verdict], champion: Champion | None) -> None:
-    import mlflow
+def _judge(cfg: Config, client, inputs: GateInputs) -> tuple[list[Verdict], dict[str, Figure], Champion | None]:
+    from edgedrive import registry
 
-    mlflow.log_metrics({f"gate/{v.gate}": v.value for v in results})
-    mlflow.log_metrics({f"gate/{v.gate}_passed": float(v.passed) for v in results})
-    mlflow.set_tag("gated_against", f"champion version {champion.version}" if champion else "no champion")
+    figures = inputs.figures(GATED)
+    champion = registry.read_champion(client)
+    return verdicts(cfg.gates, figures, champion), figures, champion
+
+
+def _log(results: list[Verdict]) -> None:
+    for v in results:
+        log.info("gate %-26s %s", v.gate, v.text())
 
 
 def gate_stage(cfg: Config) -> None:
-    """DVC stage ``gate``."""
+    """DVC stage ``gate``: the verdicts, every precision registered (:func:`edgedrive.registry.register`),
+    exit non-zero when a gate fails."""
     import mlflow
 
-    metrics_dir = Path(cfg.paths.metrics)
+    from edgedrive import registry
+
     inputs = read_inputs(cfg)
     with tracking.stage_run("gate", cfg) as run:
         client = mlflow.MlflowClient()
-        champion = read_champion(client)
-        results = verdicts(cfg.gates, inputs.edge_eval, inputs.edge_count, inputs.pil, champion)
-        _log_verdicts(results, champion)
-        versions = {}
-        for precision in PRECISIONS:
-            bundle_dir = Path(cfg.paths.onnx) / precision
-            manifest = bundle.verify_bundle(bundle_dir)
-            mlflow.log_artifacts(str(bundle_dir), f"bundles/{precision}")
-            name = MODEL_PREFIX + precision
-            try:
-                client.get_registered_model(name)
-            except mlflow.exceptions.MlflowException:
-                client.create_registered_model(name, description=f"edgedrive encoder + actor ONNX bundle, {precision}")
-            mv = client.create_model_version(
-                name,
-                source=f"{run.info.artifact_uri}/bundles/{precision}",
-                run_id=run.info.run_id,
-                tags=version_tags(precision, manifest, inputs.edge_eval, inputs.edge_count, inputs.pil, inputs.host,
-                                  results, champion),
-            )
-            client.set_registered_model_alias(name, "candidate", mv.version)
-            versions[precision] = mv.version
-        write_verdicts(cfg, results, inputs, champion, {"registered": {MODEL_PREFIX + p: v for p, v in versions.items()}})
-        mlflow.log_artifact(str(metrics_dir / "gate.json"))
-    for v in results:
-        log.info("gate %-26s %s", v.gate, v.text())
-    if not all(v.passed for v in results):
+        results, figures, champion = _judge(cfg, client, inputs)
+        report = write_verdicts(cfg, results, figures, champion)
+        versions = registry.register(cfg, client, run, inputs, results, champion)
+        write_verdicts(cfg, results, figures, champion, {"registered": versions})
+        mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
+        mlflow.log_artifact(str(Path(cfg.paths.reports) / "gate.md"))
+        registry.log_versions_table(client)
+    _log(results)
+    if not report["passed"]:
         failed = ", ".join(v.gate for v in results if not v.passed)
-        raise GateFailed(f"gates failed: {failed} (see {metrics_dir / 'gate.json'}); versions registered as failed")
+        raise GateFailed(f"gates failed: {failed} (see {Path(cfg.paths.metrics) / 'gate.json'}); versions registered as failed")
 
 
 def study_gate_stage(cfg: Config) -> None:
@@ -282,38 +286,8 @@ def study_gate_stage(cfg: Config) -> None:
 
     inputs = read_inputs(cfg)
     with tracking.stage_run("gate", cfg):
-        champion = read_champion(mlflow.MlflowClient())
-        results = verdicts(cfg.gates, inputs.edge_eval, inputs.edge_count, inputs.pil, champion)
-        _log_verdicts(results, champion)
-        write_verdicts(cfg, results, inputs, champion)
+        results, figures, champion = _judge(cfg, mlflow.MlflowClient(), inputs)
+        mlflow.log_metrics({**{k: f.value for k, f in figures.items()}, **gate_metrics(results)})
+        write_verdicts(cfg, results, figures, champion)
         mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
-    for v in results:
-        log.info("seed %d gate %-26s %s", cfg.ppo.seed, v.gate, v.text())
-
-
-def gate_markdown(results: list[Verdict], champion: Champion | None = None, info: dict | None = None) -> str:
-    against = f"champion version {champion.version}" if champion else "no champion in the registry: absolute thresholds only"
-    lines = [f"Gated against: {against}.", "", "| gate | value | threshold | runs | verdict |", "|---|---|---|---|---|"]
-    for v in results:
-        lines.append(f"| {v.gate} | {v.value:.4g} | {v.op} {v.threshold:.4g} | {v.runs} | {'pass' if v.passed else 'FAIL'} |")
-    if info:
-        lines += ["", f"Informational ({info['label']}): INT8 inference {info['inference_ms']:.4g} ms per frame, "
-                      f"PIL loop {info['loop_ms']:.4g} ms, communication {info['comm_ms']:.4g} ms (medians)."]
-    return "\n".join(lines) + "\n"
-
-
-def promote(version: str, precision: str = GATED, tracking_uri: str | None = None) -> str:
-    """Set alias ``champion`` on a registered version whose gates passed; refuse otherwise."""
-    import mlflow
-
-    client = mlflow.MlflowClient(tracking_uri=tracking_uri)
-    name = MODEL_PREFIX + precision
-    try:
-        mv = client.get_model_version(name, version)
-    except mlflow.exceptions.MlflowException as exc:
-        raise StageError(f"no version {version} of {name}: {exc}") from None
-    if mv.tags.get("gates_passed") != "true":
-        failed = {k: v for k, v in mv.tags.items() if k.startswith("gate.") and not v.startswith("pass")}
-        raise StageError(f"refusing to promote {name} version {version}: gates_passed={mv.tags.get('gates_passed')!r} {failed}")
-    client.set_registered_model_alias(name, "champion", version)
-    return f"{name} version {version} is now champion"
+    _log(results)

@@ -260,11 +260,14 @@ REGIONS = {"encoder": 0, "actor": 1}  # insn_guest.py's tags
 
 def guest_env(src: Path) -> dict[str, str]:
     """The fixed environment a counted guest runs in: the checkout's ``src`` on PYTHONPATH and nothing
-    of the host's (its size and content move the guest's stack, and with it the count)."""
+    of the host's (its size and content move the guest's stack, and with it the count), and one guest
+    thread: numpy's OpenBLAS otherwise starts a worker that polls while idle, and the plugin's counter
+    (shared by all guest threads) counted its polling, more of it when the host was loaded (a process
+    now and then came out 1.4 % heavier than its siblings)."""
     from edgedrive.emulator import GUEST_VENV
 
     return {"PATH": f"{GUEST_VENV}/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PYTHONHASHSEED": "0",
-            "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(Path(src).resolve())}
+            "PYTHONDONTWRITEBYTECODE": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(Path(src).resolve())}
 
 
 def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:

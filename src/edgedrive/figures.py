@@ -1,0 +1,105 @@
+"""One figure per quantity: what a model version is judged and compared by, read once from the stage
+metrics, each named for where it was measured.
+
+The key's prefix is the label: ``host.`` (onnxruntime on this x86 host), ``emulated.`` (onnxruntime
+arm64 under qemu, Cortex-A72: wall times move with the host's load, instruction counts do not),
+``pil_emulated.`` (the closed loop with the emulated Pi as edge node), ``pi4_estimated.`` (guest
+instructions x the calibrated Pi 4 CPI band / clock, docs/pi4-cost-model.md). The gates, gate.json,
+the registry's metrics, the version descriptions and ``python -m edgedrive versions`` all read these
+figures, so a quantity has the same value wherever it is shown.
+
+Pure: dicts in, figures out.
+"""
+
+from __future__ import annotations
+
+import statistics
+from dataclasses import dataclass
+
+
+WHERE = {"host": "host (x86)", "emulated": "emulated Pi (qemu)", "pil_emulated": "PIL loop, emulated Pi",
+         "pi4_estimated": "estimated Pi 4", "bundle": "bundle files"}
+"""A figure's label, by its key's prefix."""
+
+
+@dataclass(frozen=True)
+class Figure:
+    key: str
+    value: float
+    measured_on: str
+    runs: int
+    """measurements behind the value (episodes, processes or repeated timings)"""
+
+    @property
+    def where(self) -> str:
+        return WHERE[self.key.split(".", 1)[0]]
+
+    def shown(self) -> str:
+        """The value as a table shows it: counts and bytes whole, the rest to 4 significant digits."""
+        return f"{self.value:,.0f}" if abs(self.value) >= 1e4 else f"{self.value:.4g}"
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values)) if values else float("nan")
+
+
+def version_figures(precision: str, edge_eval: dict, edge_count: dict, pil: dict, host: dict) -> dict[str, Figure]:
+    """The figures of one precision's bundle, by key; the PIL figures only for the precision PIL drove
+    (``pil.precision``), the host's closed-loop figures only for fp32 (generate_dataset drives fp32)."""
+    e = edge_eval["precisions"][precision]
+    c = edge_count["precisions"][precision]
+    episodes = len(e["rmse_per_episode"])
+    timing = e["edge_ms_per_frame"]
+    figures = [
+        Figure("emulated.rmse_vs_fp32", e["rmse_mean"],
+               f"action-mean RMSE of onnxruntime arm64 under qemu against fp32 on the host, mean over {episodes} "
+               f"dataset episodes ({edge_eval['frames']} frames)", episodes),
+        Figure("host.inference_ms", e["host_ms_per_frame"]["median"],
+               "encoder + actor on this x86 host, onnxruntime 1 thread, median ms per frame", e["host_ms_per_frame"]["n"]),
+        Figure("emulated.inference_ms", timing["median"],
+               "encoder + actor wall time under qemu on this host (not a Pi; moves with the host's load), "
+               "median ms per frame", timing["n"]),
+        Figure("emulated.insns_per_frame", c["insns_per_frame"],
+               "guest arm64 instructions per frame (encoder + actor), exact under qemu, median of "
+               f"{edge_count['frames']} frames in each of {edge_count['processes']} processes", edge_count["processes"]),
+        Figure("emulated.encoder_insns_per_frame", c["encoder"]["median"], "guest instructions of one encoder call",
+               edge_count["processes"]),
+        Figure("emulated.actor_insns_per_frame", c["actor"]["median"], "guest instructions of one actor call",
+               edge_count["processes"]),
+        Figure("pi4_estimated.ms_optimistic", c["pi4_ms"]["optimistic"],
+               f"estimated Pi 4 compute per frame: instructions x optimistic CPI {c['cpi']['optimistic']} / "
+               f"{edge_count['clock_ghz']} GHz", edge_count["processes"]),
+        Figure("pi4_estimated.ms_pessimistic", c["pi4_ms"]["pessimistic"],
+               f"estimated Pi 4 compute per frame: instructions x pessimistic CPI {c['cpi']['pessimistic']} / "
+               f"{edge_count['clock_ghz']} GHz", edge_count["processes"]),
+    ]
+    if precision == pil["precision"]:
+        per_episode = pil["per_episode_median_ms"]
+        comm = per_episode.get("comm", [])
+        runs = len(pil["episodes"])
+        figures += [
+            Figure("pil_emulated.distance_ratio", pil["distance_ratio"],
+                   f"PIL distance (this precision on the emulated Pi) / host fp32 distance, same {runs} seeded episodes", runs),
+            Figure("pil_emulated.distance_m", pil["mean"]["distance_m"], f"PIL mean distance over {runs} episodes", runs),
+            Figure("pil_emulated.reward", pil["mean"]["reward"], f"PIL mean reward over {runs} episodes", runs),
+            Figure("pil_emulated.loop_ms", _median(per_episode.get("loop", [])),
+                   "PIL step wall time under qemu (not a Pi), median over episodes of each episode's median",
+                   len(per_episode.get("loop", []))),
+            Figure("pil_emulated.comm_ms", _median(comm),
+                   "PIL communication (socket + serialisation) per step, median over episodes of each episode's median",
+                   len(comm)),
+            Figure("pi4_estimated.step_ms_pessimistic", c["pi4_ms"]["pessimistic"] + _median(comm),
+                   "estimated Pi 4 PIL step: pessimistic compute + measured communication", len(comm)),
+        ]
+    if precision == "fp32":
+        runs = len(host["episodes"])
+        figures += [
+            Figure("host.distance_m", host["mean"]["distance_m"], f"closed loop on the host (fp32), mean over {runs} episodes", runs),
+            Figure("host.reward", host["mean"]["reward"], f"closed loop on the host (fp32), mean over {runs} episodes", runs),
+        ]
+    return {f.key: f for f in figures}
+
+
+def bundle_size_figure(manifest: dict) -> Figure:
+    return Figure("bundle.size_bytes", float(sum(int(e["bytes"]) for e in manifest["files"].values())),
+                  "encoder.onnx + actor.onnx bytes", 1)
