@@ -63,7 +63,7 @@ def test_repro_writes_every_declared_output(smoke_repo):
     gate = json.loads((smoke_repo / "metrics/gate.json").read_text())
     # a fresh registry has no champion: the absolute gates only (RMSE, real-time budget, distance ratio)
     assert gate["passed"] and gate["champion"] is None and len(gate["verdicts"]) == 3
-    assert "not gated" in gate["informational"]["label"]
+    assert "not a Pi" in gate["informational"]["label"]  # recorded beside the verdicts, not gated
     counted = json.loads((smoke_repo / "metrics/edge_count.json").read_text())
     assert set(counted["precisions"]) == {"fp32", "fp16", "int8"} and counted["processes"] == 3
     for p, c in counted["precisions"].items():

@@ -52,25 +52,24 @@ def version_figures(precision: str, edge_eval: dict, edge_count: dict, pil: dict
     timing = e["edge_ms_per_frame"]
     figures = [
         Figure("emulated.rmse_vs_fp32", e["rmse_mean"],
-               f"action-mean RMSE of onnxruntime arm64 under qemu against fp32 on the host, mean over {episodes} "
-               f"dataset episodes ({edge_eval['frames']} frames)", episodes),
+               f"action-mean RMSE of onnxruntime arm64 against fp32 on the host, mean over {episodes} dataset "
+               f"episodes ({edge_eval['frames']} frames)", episodes),
         Figure("host.inference_ms", e["host_ms_per_frame"]["median"],
-               "encoder + actor on this x86 host, onnxruntime 1 thread, median ms per frame", e["host_ms_per_frame"]["n"]),
+               "encoder + actor, onnxruntime 1 thread, median ms per frame", e["host_ms_per_frame"]["n"]),
         Figure("emulated.inference_ms", timing["median"],
-               "encoder + actor wall time under qemu on this host (not a Pi; moves with the host's load), "
-               "median ms per frame", timing["n"]),
+               "encoder + actor wall time (not a Pi's: moves with this host's load), median ms per frame", timing["n"]),
         Figure("emulated.insns_per_frame", c["insns_per_frame"],
-               "guest arm64 instructions per frame (encoder + actor), exact under qemu, median of "
+               "arm64 instructions per frame (encoder + actor), exact under qemu, median of "
                f"{edge_count['frames']} frames in each of {edge_count['processes']} processes", edge_count["processes"]),
         Figure("emulated.encoder_insns_per_frame", c["encoder"]["median"], "guest instructions of one encoder call",
                edge_count["processes"]),
         Figure("emulated.actor_insns_per_frame", c["actor"]["median"], "guest instructions of one actor call",
                edge_count["processes"]),
         Figure("pi4_estimated.ms_optimistic", c["pi4_ms"]["optimistic"],
-               f"estimated Pi 4 compute per frame: instructions x optimistic CPI {c['cpi']['optimistic']} / "
+               f"compute per frame: instructions x optimistic CPI {c['cpi']['optimistic']} / "
                f"{edge_count['clock_ghz']} GHz", edge_count["processes"]),
         Figure("pi4_estimated.ms_pessimistic", c["pi4_ms"]["pessimistic"],
-               f"estimated Pi 4 compute per frame: instructions x pessimistic CPI {c['cpi']['pessimistic']} / "
+               f"compute per frame: instructions x pessimistic CPI {c['cpi']['pessimistic']} / "
                f"{edge_count['clock_ghz']} GHz", edge_count["processes"]),
     ]
     if precision == pil["precision"]:
@@ -79,23 +78,23 @@ def version_figures(precision: str, edge_eval: dict, edge_count: dict, pil: dict
         runs = len(pil["episodes"])
         figures += [
             Figure("pil_emulated.distance_ratio", pil["distance_ratio"],
-                   f"PIL distance (this precision on the emulated Pi) / host fp32 distance, same {runs} seeded episodes", runs),
-            Figure("pil_emulated.distance_m", pil["mean"]["distance_m"], f"PIL mean distance over {runs} episodes", runs),
-            Figure("pil_emulated.reward", pil["mean"]["reward"], f"PIL mean reward over {runs} episodes", runs),
+                   f"distance with this precision on the edge / host fp32 distance, same {runs} seeded episodes", runs),
+            Figure("pil_emulated.distance_m", pil["mean"]["distance_m"], f"mean distance over {runs} episodes", runs),
+            Figure("pil_emulated.reward", pil["mean"]["reward"], f"mean reward over {runs} episodes", runs),
             Figure("pil_emulated.loop_ms", _median(per_episode.get("loop", [])),
-                   "PIL step wall time under qemu (not a Pi), median over episodes of each episode's median",
+                   "step wall time (not a Pi's), median over episodes of each episode's median",
                    len(per_episode.get("loop", []))),
             Figure("pil_emulated.comm_ms", _median(comm),
-                   "PIL communication (socket + serialisation) per step, median over episodes of each episode's median",
+                   "communication (socket + serialisation) per step, median over episodes of each episode's median",
                    len(comm)),
             Figure("pi4_estimated.step_ms_pessimistic", c["pi4_ms"]["pessimistic"] + _median(comm),
-                   "estimated Pi 4 PIL step: pessimistic compute + measured communication", len(comm)),
+                   "PIL step: pessimistic compute + the measured communication", len(comm)),
         ]
     if precision == "fp32":
         runs = len(host["episodes"])
         figures += [
-            Figure("host.distance_m", host["mean"]["distance_m"], f"closed loop on the host (fp32), mean over {runs} episodes", runs),
-            Figure("host.reward", host["mean"]["reward"], f"closed loop on the host (fp32), mean over {runs} episodes", runs),
+            Figure("host.distance_m", host["mean"]["distance_m"], f"closed loop (fp32), mean distance over {runs} episodes", runs),
+            Figure("host.reward", host["mean"]["reward"], f"closed loop (fp32), mean reward over {runs} episodes", runs),
         ]
     return {f.key: f for f in figures}
 
