@@ -186,11 +186,11 @@ def _run_facts(client, name: str, version: str, run_id: str | None) -> VersionCh
     return check
 
 
-def verify(client, name: str, version: str) -> VersionCheck:
-    """The verdict of ``name`` version ``version`` recomputed from its run's recorded figures and
+def verify(client, mv) -> VersionCheck:
+    """The verdict of the model version ``mv`` recomputed from its run's recorded figures and
     thresholds; a metric written more than once (edited after the gate) is a problem, and so is a
     version of a precision that is not gated."""
-    mv = client.get_model_version(name, version)
+    name = mv.name
     check = _run_facts(client, name, str(mv.version), mv.run_id)
     if name != model_name(GATED):
         check.problems.append(f"{name} is not gated (only {model_name(GATED)} is judged and deployed)")
@@ -214,7 +214,7 @@ def read_champion(client, precision: str = GATED) -> Champion | None:
     mv = _by_alias(client, model_name(precision), CHAMPION)
     if mv is None:
         return None
-    check = verify(client, mv.name, str(mv.version))
+    check = verify(client, mv)
     m = check.metrics if check.passed else {}
     problem = "" if check.passed else f"does not verify: {check.reason()}"
     return Champion(str(mv.version), m.get("emulated.insns_per_frame", math.nan), m.get("emulated.rmse_vs_fp32", math.nan),
@@ -248,7 +248,7 @@ def promote(version: str, precision: str = GATED, tracking_uri: str | None = Non
         mv = client.get_model_version(name, version)
     except mlflow.exceptions.MlflowException as exc:
         raise StageError(f"no version {version} of {name}: {exc}") from None
-    check = verify(client, name, str(version))
+    check = verify(client, mv)
     if not check.passed:
         shown = mv.tags.get("gates_passed")
         raise StageError(f"refusing to promote {name} version {version}: {check.reason()}"
@@ -287,12 +287,12 @@ def deploy(uri: str, out: str | Path, tracking_uri: str | None = None) -> str:
 
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
     mv = resolve(client, uri)
-    check = verify(client, mv.name, str(mv.version))
+    check = verify(client, mv)
     if not check.passed:
         raise StageError(f"refusing to deploy {uri} ({mv.name} version {mv.version}): {check.reason()}")
+    if not str(mv.source).startswith("models:/m-"):
+        raise StageError(f"refusing to deploy {uri}: its source {mv.source!r} is not a logged model")
     with tempfile.TemporaryDirectory() as tmp:
-        if not str(mv.source).startswith("models:/m-"):
-            raise StageError(f"refusing to deploy {uri}: its source {mv.source!r} is not a logged model")
         location = client.get_logged_model(str(mv.source).removeprefix("models:/")).artifact_location
         local = Path(mlflow.artifacts.download_artifacts(artifact_uri=location, dst_path=tmp, tracking_uri=tracking_uri))
         files = {name: local / "artifacts" / name for name in (*bundle.FILES, bundle.MANIFEST_FILE)}
@@ -328,7 +328,7 @@ def version_rows(client) -> list[dict[str, str]]:
     champion = None
     champion_mv = _by_alias(client, model_name(GATED), CHAMPION)
     if champion_mv is not None:
-        champion = verify(client, champion_mv.name, str(champion_mv.version))
+        champion = verify(client, champion_mv)
     rows = []
     for precision in PRECISIONS:
         name = model_name(precision)
@@ -339,8 +339,9 @@ def version_rows(client) -> list[dict[str, str]]:
             continue
         for mv in sorted(found, key=lambda v: -int(v.version)):
             shown = sorted(a for a, v in aliases.items() if str(v) == str(mv.version))
-            if precision == GATED:
-                check = verify(client, name, str(mv.version))
+            if precision == GATED:  # the champion's check is already made
+                same = champion is not None and champion.version == str(mv.version)
+                check = champion if same else verify(client, mv)
                 verdict = "PASS" if check.passed else f"FAIL: {check.reason()}"
             else:
                 check = _run_facts(client, name, str(mv.version), mv.run_id)
