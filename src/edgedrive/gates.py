@@ -122,7 +122,7 @@ def verdicts(g: GatesConfig, figures: dict[str, Figure], champion: Champion | No
         gate("distance_ratio", g.distance_ratio_min, 1),
     ]
     if champion is not None:
-        against = f"champion version {champion.version}" + (f" ({champion.problem})" if champion.problem else "")
+        against = against_text(champion)
         results += [
             gate("insns_vs_champion", champion.insns_per_frame * (1 + g.insns_vs_champion_margin), COUNT_PROCESSES_MIN, against),
             gate("rmse_vs_champion", champion.rmse_vs_fp32 + g.rmse_vs_champion_max_increase, 1, against),
@@ -266,9 +266,8 @@ def gate_stage(cfg: Config) -> None:
     with tracking.stage_run("gate", cfg) as run:
         client = mlflow.MlflowClient()
         results, figures, champion = _judge(cfg, client, inputs)
-        report = write_verdicts(cfg, results, figures, champion)
         versions = registry.register(cfg, client, run, inputs, results, champion)
-        write_verdicts(cfg, results, figures, champion, {"registered": versions})
+        report = write_verdicts(cfg, results, figures, champion, {"registered": versions})
         mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
         mlflow.log_artifact(str(Path(cfg.paths.reports) / "gate.md"))
         registry.log_versions_table(client)
