@@ -466,3 +466,50 @@ def test_imports_only_numpy_and_the_standard_library():
 def test_nothing_on_the_wire_is_executed():
     code = inspect.getsource(p).split('"""', 2)[2]  # past the module docstring, which says "unpickled"
     assert not re.search(r"\bpickle\b|\beval\(|\bexec\(|allow_pickle|marshal|np\.load\b", code)
+
+
+def test_zero_dim_beside_overflowing_dims_is_a_bad_descriptor_not_a_crash():
+    # issue 18, defect 1: (0, 2**32-1, 2**32-1) is an empty array whose shape numpy cannot build; the
+    # reshape raised ValueError and the server dropped the connection without an ERROR reply
+    payload = b"\x01\x00\x00\x00" + b"\x01\x03\x00\x00" + struct.pack("<3I", 0, 0xFFFFFFFF, 0xFFFFFFFF)
+    refuse(p.BadArrayDescriptor, r"array 0: dims \(0, 4294967295, 4294967295\) describe more than",
+           obs_payload_frame(payload))
+
+
+def test_read_frame_deadline_bounds_the_whole_frame_not_each_read():
+    # issue 18, defect 3: a peer trickling one byte at a time, each well inside a per-read timeout
+    import socket
+    import threading
+    import time
+
+    a, b = socket.socketpair()
+    frame = p.encode_hello(3, "x" * 64)
+
+    def trickle():
+        for i in range(len(frame)):
+            try:
+                b.send(frame[i:i + 1])
+            except OSError:
+                return
+            time.sleep(0.02)
+
+    threading.Thread(target=trickle, daemon=True).start()
+    a.settimeout(1.0)  # each byte arrives well within it
+    started = time.monotonic()
+    with pytest.raises(p.FrameDeadline, match="before the frame's deadline"):
+        p.read_frame(a, deadline=started + 0.3)
+    assert time.monotonic() - started < 0.6
+    a.close()
+    b.close()
+
+
+def test_read_frame_deadline_met_returns_the_frame():
+    import socket
+    import time
+
+    a, b = socket.socketpair()
+    b.sendall(p.encode_hello(4, "ok"))
+    frame = p.read_frame(a, deadline=time.monotonic() + 1.0)
+    assert p.decode_hello(frame) == (4, "ok")
+    a.close()
+    b.close()

@@ -1,8 +1,9 @@
 """The edge node's policy: the encoder and actor ONNX models, verified by hash, run with onnxruntime.
 
 Imports only numpy, onnxruntime and the standard library (this package is installed alone into the
-arm64 image). Each file is read once, its bytes are hashed and compared with the expected sha256, and
-only then is a session created from those same bytes, so what runs is exactly what was checked.
+arm64 image). Each file is read once (a regular file only: no symbolic link, device, FIFO or socket,
+and at most ``MAX_MODEL_BYTES``), its bytes are hashed and compared with the expected sha256, and only
+then is a session created from those same bytes, so what runs is exactly what was checked.
 
 Contract: ``encoder.onnx`` maps "pixels" uint8 [N,H,W,3] to "latent" float32 [N,L]; ``actor.onnx``
 maps "latent" float32 [N,L] and "nav" float32 [N,K] to "mean" float32 [N,2]. N is dynamic; H, W, L
@@ -11,8 +12,10 @@ and K are read from the models.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +24,8 @@ import onnxruntime as ort
 
 ACTION_DIM = 2
 _CHUNK = 1 << 20
+MAX_MODEL_BYTES = 256 * 1024 * 1024  # the fp32 encoder is ~7 MB; the thesis's was 53 MB
+MAX_MANIFEST_BYTES = 1024 * 1024
 
 
 class ModelIntegrityError(Exception):
@@ -35,6 +40,39 @@ class NonFiniteOutput(RuntimeError):
     """The models produced NaN or infinity (the server answers with an INTERNAL error)."""
 
 
+class ModelFileError(OSError):
+    """A model (or manifest) path that is not a regular file of an acceptable size."""
+
+
+_KINDS = {stat.S_IFDIR: "a directory", stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device",
+          stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
+
+
+def read_model_file(path: str | os.PathLike, what: str, max_bytes: int = MAX_MODEL_BYTES) -> bytes:
+    """The bytes of ``path``, read once: a regular file only (a symbolic link as its last component,
+    a device, a FIFO or a socket is refused before any byte is read, and opening cannot block), at most
+    ``max_bytes``. FileNotFoundError names the path."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ModelFileError(errno.ELOOP, f"{what} {path} is a symbolic link: refused (serve a copy of the "
+                                 "file; with DVC, cache.type copy)") from None
+        raise
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = _KINDS.get(stat.S_IFMT(st.st_mode), "not a regular file")
+            raise ModelFileError(errno.EINVAL, f"{what} {path} is {kind}: only regular files are read")
+        if st.st_size > max_bytes:
+            raise ModelFileError(errno.EFBIG, f"{what} {path} is {st.st_size} bytes, over the {max_bytes}-byte cap")
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ModelFileError(errno.EFBIG, f"{what} {path} grew past the {max_bytes}-byte cap while read")
+    return data
+
+
 def sha256_file(path: str | os.PathLike) -> str:
     """Hex sha256 of a file's bytes."""
     digest = hashlib.sha256()
@@ -45,7 +83,7 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 def _read_verified(path: str | os.PathLike, expected_sha256: str, what: str) -> tuple[bytes, str]:
-    data = Path(path).read_bytes()  # FileNotFoundError names the path
+    data = read_model_file(path, f"{what} model")  # FileNotFoundError names the path
     actual = hashlib.sha256(data).hexdigest()
     expected = str(expected_sha256).strip().lower()
     if actual != expected:
@@ -188,24 +226,40 @@ def add_model_arguments(parser) -> None:
     parser.add_argument("--encoder-sha256", help="expected sha256 of the encoder file")
     parser.add_argument("--actor", help="actor ONNX file")
     parser.add_argument("--actor-sha256", help="expected sha256 of the actor file")
+    parser.add_argument("--manifest-mac", help="with a key: the file holding the MAC of --bundle's manifest "
+                                               "(default: manifest.mac beside it)")
 
 
 MANIFEST = "manifest.json"
 BUNDLE_FILES = {"encoder": "encoder.onnx", "actor": "actor.onnx"}
 
 
-def resolve_model_arguments(parser, args) -> None:
+def resolve_model_arguments(parser, args, key: bytes | None = None) -> None:
     """Fill the model options from ``--bundle``'s manifest; ``parser.error`` when one stays unset or
-    the manifest is unreadable. The manifest is only as trusted as the folder it lies in: pass the
-    hashes explicitly when the models come from elsewhere."""
+    the manifest is unreadable. Without a key the manifest is only as trusted as the folder it lies
+    in (pass the hashes explicitly when the models come from elsewhere); with one, a manifest that
+    supplies a hash must carry its MAC under that key (``manifest.mac``, or ``--manifest-mac``), so a
+    changed file with a changed manifest is refused."""
     import json
+
+    from edgedrive.edge import auth
 
     if args.bundle:
         manifest_path = Path(args.bundle) / MANIFEST
         try:
-            files = json.loads(manifest_path.read_text())["files"]
+            manifest = read_model_file(manifest_path, "manifest", MAX_MANIFEST_BYTES)
+            files = json.loads(manifest)["files"]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             parser.error(f"--bundle {args.bundle}: cannot read {manifest_path}: {exc}")
+        needs_manifest = args.encoder_sha256 is None or args.actor_sha256 is None
+        if key is not None and needs_manifest:
+            mac_path = Path(args.manifest_mac) if args.manifest_mac else Path(args.bundle) / auth.MANIFEST_MAC
+            try:
+                mac = read_model_file(mac_path, "manifest MAC", 4096).decode("ascii", "replace")
+                auth.check_manifest_mac(key, manifest, mac, str(manifest_path))
+            except (OSError, auth.ManifestNotAuthenticated) as exc:
+                parser.error(f"--bundle {args.bundle}: the manifest is not authenticated: {exc} (sign it with "
+                             "`python -m edgedrive sign-bundle`, or pass both sha256s)")
         for role, name in BUNDLE_FILES.items():
             entry = files.get(name) if isinstance(files, dict) else None
             if getattr(args, role) is None:

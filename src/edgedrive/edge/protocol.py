@@ -13,7 +13,10 @@ integers and floats are little-endian (``struct`` format ``<4sBBHII`` for the he
     0      4    bytes   magic           b"EDGD"
     4      1    uint8   version         1
     5      1    uint8   message type    1 OBSERVATION, 2 ACTION, 3 ERROR, 4 HELLO, 5 READY
-    6      2    uint16  flags           per type; bits not defined for the type must be 0
+    6      2    uint16  flags           per type; bits not defined for the type must be 0; bit 15
+                                        (``FLAG_MAC``, any type) marks a sealed frame: its payload
+                                        ends with a 32-byte HMAC tag (``edge.auth``), which the
+                                        receiver checks and strips before decoding
     8      4    uint32  sequence number the client's step counter; a reply echoes it
     12     4    uint32  payload length  bytes after the header (at most ``max_payload``)
 
@@ -80,6 +83,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import struct
+import time
 from collections.abc import Iterator
 from typing import Any, ClassVar, NamedTuple
 
@@ -94,6 +98,7 @@ MAX_NDIM = 8
 MAX_ERROR_MESSAGE_BYTES = 1024
 ACTION_DIM = 2
 FLAG_HAS_MEAN = 0x0001
+FLAG_MAC = 0x8000  # any type: the frame is sealed (edge.auth): a 32-byte HMAC tag ends the payload
 _UINT32_MAX = 0xFFFFFFFF
 
 
@@ -132,7 +137,9 @@ class ErrorCode(enum.IntEnum):
     NON_FINITE = 11
     OUT_OF_RANGE = 12
     BAD_TEXT = 13
+    AUTH_FAILED = 14  # handshake refused, frame not sealed, bad MAC, replayed or reordered seq (fatal)
     INTERNAL = 100  # the edge could not compute an action (model failure, not a bad frame)
+    BUSY = 101  # the edge is serving another client; try again later (the connection is closed)
 
 
 def _as_code(code: int) -> ErrorCode | int:
@@ -247,6 +254,18 @@ class BadText(_CodedError):
     """Text that is not valid UTF-8."""
 
     CODE = ErrorCode.BAD_TEXT
+
+
+class AuthFailed(_CodedError):
+    """An authentication failure (edge.auth): the peer cannot be trusted, so the connection ends."""
+
+    CODE = ErrorCode.AUTH_FAILED
+    fatal = True
+
+
+class FrameDeadline(TimeoutError):
+    """A frame did not arrive whole before its deadline (``read_frame(deadline=...)``); the stream is
+    no longer usable."""
 
 
 class ConnectionClosed(ConnectionError):
@@ -435,6 +454,12 @@ def decode_arrays(payload: bytes | bytearray | memoryview) -> list[np.ndarray]:
         count_items = 1
         for d in dims:
             count_items *= d
+        nonzero = 1
+        for d in dims:
+            nonzero *= max(d, 1)
+        if count_items == 0 and nonzero * dtype.itemsize > total:  # e.g. (0, 2**32-1, 2**32-1): empty, but numpy cannot shape it
+            raise BadArrayDescriptor(f"array {i}: dims {tuple(dims)} describe more than the {total}-byte "
+                                     "payload could ever hold")
         nbytes = count_items * dtype.itemsize
         padding = _pad(nbytes)
         if total - offset < nbytes + padding:
@@ -442,7 +467,10 @@ def decode_arrays(payload: bytes | bytearray | memoryview) -> list[np.ndarray]:
                                      f"(+{padding} padding) but only {total - offset} remain in the payload")
         if any(view[offset + nbytes:offset + nbytes + padding]):
             raise BadArrayDescriptor(f"array {i}: padding after the data is not zero")
-        array = np.frombuffer(view, dtype=dtype, count=count_items, offset=offset).reshape(dims)
+        try:
+            array = np.frombuffer(view, dtype=dtype, count=count_items, offset=offset).reshape(dims)
+        except ValueError as exc:  # a guard: whatever numpy cannot build is a bad descriptor, not a crash
+            raise BadArrayDescriptor(f"array {i}: {dtype.name} {tuple(dims)} cannot be built: {exc}") from None
         array.flags.writeable = False  # also when the caller's buffer is mutable
         arrays.append(array)
         offset += nbytes + padding
@@ -616,13 +644,23 @@ def decode_ready(frame: FrameLike, *, max_payload: int = DEFAULT_MAX_PAYLOAD) ->
 # Stream I/O (blocking sockets or binary files)
 
 
-def _read_exactly(source: Any, n: int, what: str, *, eof_ok: bool) -> bytes | None:
-    """Exactly ``n`` bytes; None on EOF before the first byte if ``eof_ok``, else ConnectionClosed."""
+def _read_exactly(source: Any, n: int, what: str, *, eof_ok: bool, deadline: float | None = None) -> bytes | None:
+    """Exactly ``n`` bytes; None on EOF before the first byte if ``eof_ok``, else ConnectionClosed; a
+    socket source gets at most until ``deadline`` (time.monotonic) for all of them, else FrameDeadline."""
     buf = bytearray(n)
     view = memoryview(buf)
     got = 0
     while got < n:
-        if hasattr(source, "recv_into"):
+        if deadline is not None and hasattr(source, "settimeout"):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise FrameDeadline(f"{got} of {n} {what} bytes arrived before the frame's deadline")
+            source.settimeout(left)
+            try:
+                k = source.recv_into(view[got:], n - got)
+            except TimeoutError:
+                raise FrameDeadline(f"{got} of {n} {what} bytes arrived before the frame's deadline") from None
+        elif hasattr(source, "recv_into"):
             k = source.recv_into(view[got:], n - got)
         elif hasattr(source, "readinto"):
             k = source.readinto(view[got:])
@@ -638,19 +676,22 @@ def _read_exactly(source: Any, n: int, what: str, *, eof_ok: bool) -> bytes | No
     return bytes(buf)
 
 
-def read_frame(source: Any, max_payload: int = DEFAULT_MAX_PAYLOAD) -> Frame | None:
+def read_frame(source: Any, max_payload: int = DEFAULT_MAX_PAYLOAD, *, deadline: float | None = None) -> Frame | None:
     """Read one frame from a blocking socket or binary file: exactly the header, then exactly the payload.
 
     Returns None on a clean EOF between frames and raises ``ConnectionClosed`` on EOF inside one. A
     bad magic, version or oversize length raises before any payload byte is read (``fatal``); an
-    unknown message type raises after the payload is consumed, so the stream stays usable. A socket
-    timeout inside a frame propagates and leaves the stream unusable: apply deadlines between frames.
+    unknown message type raises after the payload is consumed, so the stream stays usable.
+
+    ``deadline`` (a ``time.monotonic()`` instant) bounds the whole frame on a socket, however its bytes
+    trickle in: past it ``FrameDeadline`` is raised and the stream is unusable (close it). Without a
+    deadline the socket's own timeout applies to each read.
     """
-    raw = _read_exactly(source, HEADER_SIZE, "header", eof_ok=True)
+    raw = _read_exactly(source, HEADER_SIZE, "header", eof_ok=True, deadline=deadline)
     if raw is None:
         return None
     msg_type, flags, seq, length = _parse_framing(raw, max_payload)
-    payload = _read_exactly(source, length, "payload", eof_ok=False) if length else b""
+    payload = _read_exactly(source, length, "payload", eof_ok=False, deadline=deadline) if length else b""
     return Frame(Header(_known_type(msg_type, seq), flags, seq, length), payload)
 
 
