@@ -21,7 +21,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from edgedrive.edge import batch
+from edgedrive.edge import auth, batch
 from edgedrive.edge import protocol as p
 from edgedrive.edge.models import ModelIntegrityError, NonFiniteOutput, load_policy_pair, sha256_file
 
@@ -78,9 +78,13 @@ def model_args(models: dict, actor: str = "actor", encoder_sha: str | None = Non
             "--actor", models[actor]["path"], "--actor-sha256", actor_sha or models[actor]["sha256"]]
 
 
-def start_server(models: dict, *extra: str, actor: str = "actor") -> tuple[subprocess.Popen, tuple[str, int]]:
-    proc = subprocess.Popen([sys.executable, "-m", "edgedrive.edge.server", *model_args(models, actor),
-                             "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def start_server(models: dict, *extra: str, actor: str = "actor", stderr=subprocess.PIPE,
+                 model_options: list[str] | None = None) -> tuple[subprocess.Popen, tuple[str, int]]:
+    """The server as a subprocess, once it printed READY; ``stderr`` may be a file (a long run's log
+    must not fill a pipe nobody reads)."""
+    options = model_args(models, actor) if model_options is None else model_options
+    proc = subprocess.Popen([sys.executable, "-m", "edgedrive.edge.server", *options, "--port", "0", *extra],
+                            stdout=subprocess.PIPE, stderr=stderr, text=True)
     ready, _, _ = select.select([proc.stdout], [], [], 60)
     line = proc.stdout.readline() if ready else ""
     if not line.startswith("READY "):
@@ -194,15 +198,423 @@ def test_sampled_actions_are_reproducible_known_and_spread_by_sigma(models, refe
     assert abs(noise.std() - SIGMA) < 0.02 and abs(noise.mean()) < 0.03
 
 
-def test_a_second_client_waits_until_the_first_leaves(server, reference):
-    first = connect(server)
-    p.decode_ready(ask(first, p.encode_hello(1)))
-    with connect(server) as second:
-        pixels, nav = observation(5)
-        second.sendall(p.encode_observation(2, pixels, nav))
-        assert select.select([second], [], [], 0.3)[0] == []  # queued behind the first client
-        first.close()
-        assert p.decode_action(p.read_frame(second))[0] == 2
+def busy_refusal(sock: socket.socket) -> float:
+    """Seconds until the edge's BUSY reply (ERROR, seq 0, unsealed), which is followed by the close."""
+    started = time.monotonic()
+    reply = p.read_frame(sock)
+    elapsed = time.monotonic() - started
+    assert reply is not None and reply.header.flags == 0
+    seq, _, message = expect_error(reply, p.ErrorCode.BUSY)
+    assert seq == 0 and "serves another client" in message
+    expect_closed(sock)
+    return elapsed
+
+
+def test_a_second_client_is_refused_busy_at_once_and_the_first_is_unaffected(server, reference):
+    # the old server let the second client wait silently in the listen backlog
+    with connect(server) as first:
+        p.decode_ready(ask(first, p.encode_hello(1)))
+        with connect(server, timeout=5.0) as second:
+            second.sendall(p.encode_observation(2, *observation(5)))  # drained by the edge, not answered
+            assert busy_refusal(second) < 1.5
+        check_answers(first, reference)
+    check_next_client(server, reference)
+
+
+def test_max_clients_counts_served_clients_not_refused_ones(models, reference):
+    proc, address = start_server(models, "--deterministic", "--max-clients", "1")
+    try:
+        with connect(address) as first:
+            p.decode_ready(ask(first, p.encode_hello(1)))
+            for _ in range(2):
+                with connect(address, timeout=5.0) as other:
+                    busy_refusal(other)
+            check_answers(first, reference)
+        out, err = proc.communicate(timeout=20)  # exits by itself once its one client left
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and out == ""
+    assert err.count("refused (BUSY)") == 2 and "1 observations answered" in err and "served 1 clients" in err
+    assert all(line.startswith("edge: ") for line in err.splitlines()), err  # one whole line per write
+
+
+def test_sigterm_while_a_client_is_mid_frame_exits_promptly(models):
+    proc, address = start_server(models, "--frame-timeout", "30", "--idle-timeout", "0")
+    try:
+        with connect(address) as sock:
+            sock.sendall(_good()[:1000])  # the rest never comes; the frame deadline is 30 s away
+            time.sleep(0.3)
+            started = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=20)
+            assert time.monotonic() - started < 8  # process exit included; the frame deadline was 30 s off
+            expect_closed(sock)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and out == ""
+    assert "server stopping" in err and "SIGTERM: exiting" in err
+
+
+def test_zero_beside_overflowing_dims_is_a_bad_descriptor_and_the_connection_lives(server, reference):
+    # (0, 2**32-1, 2**32-1): an empty array numpy cannot shape; it once escaped as an internal error
+    pixels_block = struct.pack("<BBH3I", 1, 3, 0, 0, 2**32 - 1, 2**32 - 1)
+    nav = np.zeros(NAV, np.float32)
+    nav_block = struct.pack("<BBHI", 2, 1, 0, NAV) + nav.tobytes()
+    frame = p.encode_frame(p.MessageType.OBSERVATION, 31, struct.pack("<B3x", 2) + pixels_block + nav_block)
+    with connect(server) as sock:
+        seq, _, _ = expect_error(ask(sock, frame), p.ErrorCode.BAD_ARRAY_DESCRIPTOR)
+        assert seq == 31
+        check_answers(sock, reference)
+
+
+# --- timeouts -------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def strict_server(models, tmp_path_factory):
+    """Short timeouts: idle 1 s between frames, 2 s for a whole frame; (address, its stderr file)."""
+    log = tmp_path_factory.mktemp("strict_server") / "stderr.log"
+    with log.open("w") as stderr:
+        proc, address = start_server(models, "--deterministic", "--idle-timeout", "1", "--frame-timeout", "2",
+                                     stderr=stderr)
+    yield address, log
+    rc, _, _ = stop_server(proc)
+    assert rc == 0, log.read_text()
+
+
+def wait_for_log(log: Path, text: str, timeout: float = 5.0) -> str:
+    """The server's log once it contains ``text`` (its line follows the close by a moment)."""
+    deadline = time.monotonic() + timeout
+    while text not in (content := log.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert text in content, content
+    return content
+
+
+def seconds_until_closed(sock: socket.socket, limit: float) -> float:
+    started = time.monotonic()
+    sock.settimeout(limit)
+    expect_closed(sock)
+    return time.monotonic() - started
+
+
+def test_idle_timeout_defaults_to_30_s_and_0_means_never():
+    from edgedrive.edge.server import parse_args
+
+    common = ["--encoder", "e", "--encoder-sha256", "0" * 64, "--actor", "a", "--actor-sha256", "0" * 64]
+    assert parse_args(common).idle_timeout == 30.0 and parse_args(common).frame_timeout == 10.0
+    assert parse_args([*common, "--idle-timeout", "0"]).idle_timeout == 0.0  # main passes 0 as None: never
+
+
+def test_a_silent_client_is_dropped_after_the_idle_timeout(strict_server, reference):
+    address, log = strict_server
+    with connect(address) as sock:
+        check_answers(sock, reference)  # the idle clock restarts after every frame
+        assert 0.8 < seconds_until_closed(sock, 10) < 4
+    wait_for_log(log, "1 observations answered, 0 errors, ")
+    wait_for_log(log, "idle for 1.0 s")
+    check_next_client(address, reference)
+
+
+def test_a_trickling_client_is_dropped_at_the_whole_frame_deadline(strict_server, reference):
+    # one byte per 0.5 s: every read is well within 2 s, but the frame is not; the old per-read timeout
+    # would have kept it for 38 KB x 0.5 s
+    address, log = strict_server
+    frame = _good()
+    with connect(address) as sock:
+        started = time.monotonic()
+        closed_at = None
+        for byte in frame[:20]:
+            try:
+                sock.sendall(bytes([byte]))
+            except OSError:
+                closed_at = time.monotonic() - started
+                break
+            if select.select([sock], [], [], 0.5)[0]:
+                expect_closed(sock)
+                closed_at = time.monotonic() - started
+                break
+        assert closed_at is not None, "still connected after 10 s of trickling"
+        assert 1.8 < closed_at < 4.5
+    wait_for_log(log, "frame not complete 2.0 s after its first byte")
+    check_next_client(address, reference)
+
+
+# --- authentication ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def key_file(tmp_path_factory) -> Path:
+    return auth.create_key_file(tmp_path_factory.mktemp("edge_key") / "pil.key")
+
+
+class AuthClient:
+    """The client's side of edge.auth's handshake and sealed frames over one socket."""
+
+    def __init__(self, sock: socket.socket, key: bytes) -> None:
+        self.sock, self.key = sock, key
+        self.session: auth.Session | None = None
+
+    def challenge(self, seq: int = 1) -> str:
+        """Steps 1-2: the unsealed HELLO with a nonce; the edge's challenge is checked and returned."""
+        client_nonce = auth.new_nonce()
+        reply = ask(self.sock, p.encode_hello(seq, auth.hello_payload(client_nonce)))
+        assert reply is not None and reply.header.flags == 0, reply
+        got_seq, text = p.decode_ready(reply)
+        assert got_seq == seq
+        session_key = auth.session_key(self.key, client_nonce, auth.parse_nonce(text, "server_nonce"))
+        auth.check_edge_proof(text, session_key)
+        self.session = auth.Session(session_key, "client")
+        return text
+
+    def handshake(self, seq: int = 1) -> dict:
+        """The whole handshake; the edge's info (sealed READY)."""
+        self.challenge(seq)
+        got_seq, text = p.decode_ready(self.ask(p.encode_hello(seq + 1, '{"client":"test"}')))
+        assert got_seq == seq + 1
+        return json.loads(text)
+
+    def seal(self, frame: bytes) -> bytes:
+        return self.session.seal(frame)
+
+    def ask(self, frame: bytes) -> p.Frame:
+        """Send ``frame`` sealed; the reply, opened (AuthFailed when it is not sealed by the edge)."""
+        reply = ask(self.sock, self.seal(frame))
+        assert reply is not None, "the edge closed the connection"
+        return self.session.open(reply)
+
+
+def expect_auth_failed(sock: socket.socket, reply: p.Frame | None = None) -> str:
+    """An UNSEALED ERROR AUTH_FAILED, then the close; its message."""
+    reply = p.read_frame(sock) if reply is None else reply
+    assert reply is not None and not reply.header.flags & p.FLAG_MAC, reply
+    _, _, message = expect_error(reply, p.ErrorCode.AUTH_FAILED)
+    expect_closed(sock)
+    return message
+
+
+@pytest.fixture(scope="module")
+def auth_server(models, key_file):
+    proc, address = start_server(models, "--deterministic", "--frame-timeout", "1.0", "--key-file", str(key_file))
+    yield address
+    rc, out, err = stop_server(proc)
+    assert rc == 0, err
+    key = auth.load_key(key_file)
+    assert key.hex() not in err and key.hex().upper() not in err and key.hex() not in out  # never logged
+    assert f"key id {auth.key_id(key)}" in err
+
+
+def check_authenticated_client(address: tuple[str, int], key: bytes, reference: Reference) -> None:
+    with connect(address) as sock:
+        client = AuthClient(sock, key)
+        client.handshake()
+        pixels, nav = observation(42)
+        seq, action, compute_s, mean = p.decode_action(client.ask(p.encode_observation(10, pixels, nav)))
+        assert seq == 10 and compute_s > 0
+        np.testing.assert_array_equal(mean, reference.mean(pixels, nav))
+
+
+def test_authenticated_session_gets_sealed_replies_and_the_info_only_after_the_proof(auth_server, key_file,
+                                                                                     models, reference):
+    key = auth.load_key(key_file)
+    with connect(auth_server) as sock:
+        client = AuthClient(sock, key)
+        challenge = json.loads(client.challenge(seq=5))
+        assert set(challenge) == {"auth", "server_nonce", "proof"}  # no hashes, no sigma before the proof
+        got_seq, text = p.decode_ready(client.ask(p.encode_hello(6, "{}")))
+        info = json.loads(text)
+        assert got_seq == 6 and info["auth"] == auth.SCHEME and info["key_id"] == auth.key_id(key)
+        assert info["encoder_sha256"] == models["encoder"]["sha256"]
+        assert info["actor_sha256"] == models["actor"]["sha256"]
+        assert info["image_shape"] == [H, W, C] and info["nav_dim"] == NAV and info["sigma"] == SIGMA
+        assert info["deterministic"] is True and info["protocol_version"] == p.VERSION
+        for seq in (7, 8, 1000):
+            pixels, nav = observation(seq)
+            started = time.perf_counter()
+            got, action, compute_s, mean = p.decode_action(client.ask(p.encode_observation(seq, pixels, nav)))
+            assert got == seq and 0 < compute_s < time.perf_counter() - started
+            np.testing.assert_array_equal(mean, reference.mean(pixels, nav))
+        # a protocol error inside a valid sealed frame: a sealed ERROR, and the session goes on
+        small = observation(3, shape=(H // 2, W // 2, C))
+        seq, _, _ = expect_error(client.ask(p.encode_observation(1001, *small)), p.ErrorCode.SHAPE_MISMATCH)
+        assert seq == 1001
+        assert p.decode_ready(client.ask(p.encode_hello(1002)))[0] == 1002
+        assert p.decode_action(client.ask(p.encode_observation(1003, *observation(1))))[0] == 1003
+
+
+def _sealed_with_another_key(seq: int) -> bytes:
+    return auth.Session(b"\x01" * 32, "client").seal(p.encode_hello(seq, "{}"))
+
+
+def observation_first(sock, key):
+    expect_auth_failed(sock, ask(sock, _good(1)))
+
+
+def sealed_hello_first(sock, key):
+    expect_auth_failed(sock, ask(sock, _sealed_with_another_key(1)))
+
+
+def hello_without_nonce(sock, key):
+    expect_auth_failed(sock, ask(sock, p.encode_hello(1, '{"client":"old"}')))
+
+
+def hello_not_json(sock, key):
+    expect_auth_failed(sock, ask(sock, p.encode_hello(1, "{not json")))
+
+
+def short_nonce(sock, key):
+    expect_auth_failed(sock, ask(sock, p.encode_hello(1, json.dumps({"auth": auth.SCHEME, "client_nonce": "ab"}))))
+
+
+def unknown_type_first(sock, key):
+    expect_auth_failed(sock, ask(sock, p.encode_frame(99, 1, b"x")))
+
+
+def oversize_before_the_proof(sock, key):
+    # more than a handshake needs: refused before it is read (the edge allocates nothing for it)
+    sock.sendall(p.encode_header(p.MessageType.HELLO, 1, 1 << 20))
+    expect_error(p.read_frame(sock), p.ErrorCode.PAYLOAD_TOO_LARGE)
+    expect_closed(sock)
+
+
+def proof_unsealed(sock, key):
+    AuthClient(sock, key).challenge()
+    expect_auth_failed(sock, ask(sock, p.encode_hello(2, "{}")))
+
+
+def proof_with_another_key(sock, key):
+    AuthClient(sock, key).challenge()  # a fake client cannot compute the session key: it guesses one
+    expect_auth_failed(sock, ask(sock, _sealed_with_another_key(2)))
+
+
+def observation_as_the_proof(sock, key):
+    client = AuthClient(sock, key)
+    client.challenge()
+    expect_auth_failed(sock, ask(sock, client.seal(_good(2))))
+
+
+def unsealed_after_the_handshake(sock, key):
+    AuthClient(sock, key).handshake()
+    expect_auth_failed(sock, ask(sock, _good(3)))
+
+
+def tampered_byte(sock, key):
+    client = AuthClient(sock, key)
+    client.handshake()
+    frame = bytearray(client.seal(_good(3)))
+    frame[5000] ^= 0x01  # one pixel bit
+    expect_auth_failed(sock, ask(sock, bytes(frame)))
+
+
+def replayed_frame(sock, key):
+    client = AuthClient(sock, key)
+    client.handshake()
+    frame = client.seal(_good(3))
+    assert p.decode_action(client.session.open(ask(sock, frame)))[0] == 3
+    assert "replayed" in expect_auth_failed(sock, ask(sock, frame))
+
+
+def reordered_frames(sock, key):
+    client = AuthClient(sock, key)
+    client.handshake()
+    earlier = client.seal(_good(9))
+    later = client.seal(_good(10))
+    assert p.decode_action(client.session.open(ask(sock, later)))[0] == 10
+    assert "reordered" in expect_auth_failed(sock, ask(sock, earlier))
+
+
+def reflected_frame(sock, key):
+    client = AuthClient(sock, key)
+    client.handshake()
+    reply = ask(sock, client.seal(_good(3)))  # the edge's own sealed ACTION, fed back to it byte for byte
+    assert reply.header.flags & p.FLAG_MAC
+    reflected = p.encode_frame(reply.header.msg_type, reply.header.seq, reply.payload, reply.header.flags)
+    assert "bad MAC" in expect_auth_failed(sock, ask(sock, reflected))  # the direction label differs
+
+
+def unknown_type_after_the_handshake(sock, key):
+    client = AuthClient(sock, key)
+    client.handshake()
+    expect_auth_failed(sock, ask(sock, p.encode_frame(99, 3, b"x" * 40, p.FLAG_MAC)))
+
+
+@pytest.mark.parametrize("attack", [
+    observation_first, sealed_hello_first, hello_without_nonce, hello_not_json, short_nonce, unknown_type_first,
+    oversize_before_the_proof, proof_unsealed, proof_with_another_key, observation_as_the_proof,
+    unsealed_after_the_handshake, tampered_byte, replayed_frame, reordered_frames, reflected_frame,
+    unknown_type_after_the_handshake,
+], ids=lambda f: f.__name__)
+def test_authentication_failure_is_an_unsealed_auth_failed_and_the_close(auth_server, key_file, reference, attack):
+    key = auth.load_key(key_file)
+    with connect(auth_server) as sock:
+        attack(sock, key)
+    check_authenticated_client(auth_server, key, reference)
+
+
+def test_without_a_key_ready_says_auth_null_and_sealed_frames_are_bad_flags(server, reference):
+    with connect(server) as sock:
+        info = json.loads(p.decode_ready(ask(sock, p.encode_hello(1)))[1])
+        assert info["auth"] is None and "key_id" not in info and info["nav_dim"] == NAV
+        sealed = auth.Session(b"\x02" * 32, "client").seal(_good(2))
+        expect_error(ask(sock, sealed), p.ErrorCode.BAD_FLAGS)
+        check_answers(sock, reference)
+
+
+def _server_exit(models: dict, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "edgedrive.edge.server", *model_args(models), "--port", "0",
+                           *extra], capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("problem", ["group_readable", "symlink", "malformed", "missing", "directory"])
+def test_a_bad_key_file_exits_2_with_the_reason_and_never_listens(models, tmp_path, problem):
+    path = tmp_path / "pil.key"
+    if problem == "group_readable":
+        auth.create_key_file(path).chmod(0o640)
+        reason = "mode 0640"
+    elif problem == "symlink":
+        target = auth.create_key_file(tmp_path / "real.key")
+        path.symlink_to(target)
+        reason = "symbolic link"
+    elif problem == "malformed":
+        path.write_text("not hex\n")
+        path.chmod(0o600)
+        reason = "64 hex digits"
+    elif problem == "missing":
+        reason = "does not exist"
+    else:
+        path.mkdir(mode=0o700)
+        reason = "not a regular file"
+    out = _server_exit(models, "--key-file", str(path))
+    assert out.returncode == 2 and "READY" not in out.stdout
+    assert "--key-file" in out.stderr and reason in out.stderr, out.stderr
+
+
+def test_without_a_key_the_server_refuses_a_non_loopback_address(models):
+    out = _server_exit(models, "--host", "0.0.0.0")
+    assert out.returncode == 2 and "READY" not in out.stdout
+    assert "not a loopback address" in out.stderr and "--key-file" in out.stderr
+
+
+@pytest.mark.parametrize("host, allowed", [
+    ("127.0.0.1", True), ("127.1.2.3", True), ("::1", True), ("localhost", True),
+    ("0.0.0.0", False), ("::", False), ("", False), ("192.168.1.10", False), ("example.org", False),
+])
+def test_loopback_hosts_need_no_key_others_do(tmp_path, capsys, host, allowed):
+    from edgedrive.edge.server import is_loopback, parse_args
+
+    assert is_loopback(host) is allowed
+    common = ["--encoder", "e", "--encoder-sha256", "0" * 64, "--actor", "a", "--actor-sha256", "0" * 64,
+              "--host", host]
+    if allowed:
+        assert parse_args(common).key is None
+    else:
+        with pytest.raises(SystemExit) as exit_:
+            parse_args(common)
+        assert exit_.value.code == 2 and "not a loopback address" in capsys.readouterr().err
+    key_path = auth.create_key_file(tmp_path / "k")
+    assert parse_args([*common, "--key-file", str(key_path)]).key == auth.load_key(key_path)  # any host with a key
 
 
 # --- bad clients: each gets an ERROR or a closed connection, and the next client is served ------------

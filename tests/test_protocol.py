@@ -472,7 +472,7 @@ def test_zero_dim_beside_overflowing_dims_is_a_bad_descriptor_not_a_crash():
     # issue 18, defect 1: (0, 2**32-1, 2**32-1) is an empty array whose shape numpy cannot build; the
     # reshape raised ValueError and the server dropped the connection without an ERROR reply
     payload = b"\x01\x00\x00\x00" + b"\x01\x03\x00\x00" + struct.pack("<3I", 0, 0xFFFFFFFF, 0xFFFFFFFF)
-    refuse(p.BadArrayDescriptor, r"array 0: dims \(0, 4294967295, 4294967295\) describe more than",
+    refuse(p.BadArrayDescriptor, r"array 0: dims \(0, 4294967295, 4294967295\) describe more than an array can address",
            obs_payload_frame(payload))
 
 
@@ -513,3 +513,9 @@ def test_read_frame_deadline_met_returns_the_frame():
     assert p.decode_hello(frame) == (4, "ok")
     a.close()
     b.close()
+
+
+def test_an_empty_array_with_large_other_dims_still_decodes():
+    block = p.encode_arrays([np.zeros((7, 0, 6, 5), np.uint8)])
+    (array,) = p.decode_arrays(block)
+    assert array.shape == (7, 0, 6, 5)

@@ -100,14 +100,16 @@ def load_key(path: str | os.PathLike) -> bytes:
         if exc.errno == errno.ELOOP:
             raise KeyFileError(f"key file {path} is a symbolic link: refused (give the file itself)") from None
         raise KeyFileError(f"key file {path}: {exc.strerror}") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
+    try:  # fstat before any read: os.fdopen would refuse a directory with a message naming only the fd
+        st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise KeyFileError(f"key file {path} is not a regular file")
         if st.st_mode & 0o077:
             raise KeyFileError(f"key file {path} has mode {stat.S_IMODE(st.st_mode):04o}: group or others may "
                                "read or write it; chmod 600 it")
-        data = f.read(_MAX_KEY_FILE + 1)
+        data = os.read(fd, _MAX_KEY_FILE + 1)
+    finally:
+        os.close(fd)
     text = data.decode("ascii", errors="replace").strip()
     if len(data) > _MAX_KEY_FILE or len(text) != 2 * KEY_BYTES or any(c not in "0123456789abcdefABCDEF" for c in text):
         raise KeyFileError(f"key file {path} must hold one line of {2 * KEY_BYTES} hex digits "

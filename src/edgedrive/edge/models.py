@@ -48,10 +48,11 @@ _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFCHR: "a character device", stat.
           stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
-def read_model_file(path: str | os.PathLike, what: str, max_bytes: int = MAX_MODEL_BYTES) -> bytes:
+def read_model_file(path: str | os.PathLike, what: str, max_bytes: int | None = None) -> bytes:
     """The bytes of ``path``, read once: a regular file only (a symbolic link as its last component,
     a device, a FIFO or a socket is refused before any byte is read, and opening cannot block), at most
     ``max_bytes``. FileNotFoundError names the path."""
+    max_bytes = MAX_MODEL_BYTES if max_bytes is None else max_bytes
     flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
     try:
         fd = os.open(path, flags)
@@ -60,11 +61,15 @@ def read_model_file(path: str | os.PathLike, what: str, max_bytes: int = MAX_MOD
             raise ModelFileError(errno.ELOOP, f"{what} {path} is a symbolic link: refused (serve a copy of the "
                                  "file; with DVC, cache.type copy)") from None
         raise
-    with os.fdopen(fd, "rb") as f:
+    try:
         st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
+        if not stat.S_ISREG(st.st_mode):  # checked on the descriptor before any read (a directory, a FIFO)
             kind = _KINDS.get(stat.S_IFMT(st.st_mode), "not a regular file")
             raise ModelFileError(errno.EINVAL, f"{what} {path} is {kind}: only regular files are read")
+    except BaseException:
+        os.close(fd)
+        raise
+    with os.fdopen(fd, "rb") as f:
         if st.st_size > max_bytes:
             raise ModelFileError(errno.EFBIG, f"{what} {path} is {st.st_size} bytes, over the {max_bytes}-byte cap")
         data = f.read(max_bytes + 1)

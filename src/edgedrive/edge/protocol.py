@@ -394,6 +394,7 @@ def _stamped(seq: int) -> Iterator[None]:
 
 _DTYPES = {1: np.dtype("u1"), 2: np.dtype("<f4")}
 _DTYPE_CODES = {np.dtype("u1"): 1, np.dtype("<f4"): 2}
+_MAX_SHAPE_BYTES = int(np.iinfo(np.intp).max)  # numpy refuses a shape whose nonzero dims exceed it
 _PREAMBLE = struct.Struct("<B3x")
 _DESCRIPTOR = struct.Struct("<BBH")
 
@@ -457,9 +458,9 @@ def decode_arrays(payload: bytes | bytearray | memoryview) -> list[np.ndarray]:
         nonzero = 1
         for d in dims:
             nonzero *= max(d, 1)
-        if count_items == 0 and nonzero * dtype.itemsize > total:  # e.g. (0, 2**32-1, 2**32-1): empty, but numpy cannot shape it
-            raise BadArrayDescriptor(f"array {i}: dims {tuple(dims)} describe more than the {total}-byte "
-                                     "payload could ever hold")
+        if count_items == 0 and nonzero * dtype.itemsize > _MAX_SHAPE_BYTES:  # e.g. (0, 2**32-1, 2**32-1):
+            raise BadArrayDescriptor(f"array {i}: dims {tuple(dims)} describe more than an array can address "
+                                     "(empty, but no array of that shape can be built)")
         nbytes = count_items * dtype.itemsize
         padding = _pad(nbytes)
         if total - offset < nbytes + padding:
