@@ -133,6 +133,7 @@ edge:
   latency_frames: 100
   container_engine: podman
   image: ''
+  key_file: ''
 edge_cost:
   processes: 3
   frames: 20
@@ -162,6 +163,11 @@ pil:
   - 5.0
   - 20.0
   - 50.0
+  safe_after_ms: 400.0
+  abort_after_s: 10.0
+  stall_rate_hz: 5.0
+  stall_after_s: 20.0
+  stall_s: 2.0
 gates:
   int8_rmse_max: 0.005
   rmse_vs_champion_max_increase: 0.001

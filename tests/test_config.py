@@ -93,6 +93,10 @@ def test_smoke_differs_only_in_size():
         ("collect.no_such_key", 1, "no_such_key"),
         ("edge.runtime", "docker", "edge.runtime"),
         ("pil.mode", "async", "pil.mode"),
+        ("pil.safe_after_ms", 0.0, "pil.safe_after_ms"),
+        ("pil.abort_after_s", 0.3, "pil.abort_after_s"),  # not longer than safe_after_ms (400)
+        ("pil.stall_s", 10.0, "pil.stall_s"),  # a stall as long as abort_after_s tests the abort, not the safe action
+        ("pil.stall_rate_hz", 0.0, "pil.stall_rate_hz"),
         ("gates.runs", 2, "gates.runs"),
     ],
 )

@@ -16,6 +16,7 @@ import yaml
 
 from conftest import _run
 from edgedrive.config import from_dict
+from edgedrive.edge import auth
 from edgedrive.pil import EdgeClient, EdgeNode, EdgeUnreachable, PilFailed, client_for, run_pil
 
 pytestmark = pytest.mark.slow
@@ -60,8 +61,10 @@ def test_realtime_mode_counts_deadline_misses(smoke_repo):
     report = run_pil(fast)
     row = report["episodes"][0]
     assert row["steps"] > 0 and 0 <= row["deadline_misses"] <= row["steps"]
+    assert 0 <= row["safe_steps"] <= row["deadline_misses"]
     # ticks four times shorter than the emulated Pi's measured lock-step round trip: an answer cannot
-    # arrive within the tick it was asked in, so most steps hold the last action
+    # arrive within the tick it was asked in, so it is dropped as stale (never applied a tick late), and
+    # after pil.safe_after_ms without a fresh one the car brakes; the edge still answers: it is not lost
     emulated = _cfg(smoke_repo, runtime="rootfs")
     lockstep = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, episodes=1))
     measured = run_pil(lockstep)["latency"]["round_trip_ms_median"]
@@ -69,6 +72,9 @@ def test_realtime_mode_counts_deadline_misses(smoke_repo):
     hopeless = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, mode="realtime", realtime_hz=hz, episodes=1))
     row = run_pil(hopeless)["episodes"][0]
     assert row["deadline_misses"] > row["steps"] / 2, (row, measured)
+    assert row["stale_replies"] > 0 and row["outcome"] != "edge_lost", row
+    if row["steps"] / hz > emulated.pil.safe_after_ms / 1e3 + 2 / hz:  # blind for longer than safe_after_ms
+        assert row["safe_steps"] > 0, row
 
 
 def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypatch):
@@ -99,13 +105,16 @@ def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypa
 def test_pil_stage_on_the_emulated_pi_reports_emulated_timings(smoke_repo):
     report = json.loads((smoke_repo / "metrics/pil.json").read_text())
     assert report["emulated"] and report["runtime"] == "rootfs"
+    assert report["authenticated"] and report["edge"]["auth"] == "hmac-sha256-v1"
     assert {"loop_ms_median", "comm_ms_median", "edge_compute_ms_median", "serialise_ms_median"} <= set(report["latency"])
     assert len(report["per_episode_median_ms"]["loop"]) == len(report["episodes"]) >= 3
 
 
 def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_repo, tmp_path):
     params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
-    params["edge"].update(runtime="remote", host="127.0.0.1", port=_closed_port(), connect_timeout_s=1.0)
+    key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")  # remote: the key must be given
+    params["edge"].update(runtime="remote", host="127.0.0.1", port=_closed_port(), connect_timeout_s=1.0,
+                          key_file=str(key_file))
     for key, rel in params["paths"].items():
         params["paths"][key] = str(smoke_repo / rel)
     params["paths"]["metrics"] = str(tmp_path / "metrics")

@@ -3,9 +3,13 @@ in the smoke pipeline (test_pipeline.py)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
-from edgedrive.pil_realtime import markdown, summarise_rate
+from edgedrive.compose import compose_params
+from edgedrive.config import from_dict
+from edgedrive.pil_realtime import markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
 
 
 def _report(rows, distance_ratio=0.5, reward_ratio=0.25):
@@ -14,8 +18,10 @@ def _report(rows, distance_ratio=0.5, reward_ratio=0.25):
 
 
 ROWS = [
-    {"steps": 100, "deadline_misses": 10, "distance_m": 200.0, "reward": 50.0, "completed": 0, "outcome": "off_lane"},
-    {"steps": 300, "deadline_misses": 0, "distance_m": 500.0, "reward": 150.0, "completed": 1, "outcome": "route_complete"},
+    {"steps": 100, "deadline_misses": 10, "safe_steps": 4, "stale_replies": 3, "distance_m": 200.0, "reward": 50.0,
+     "completed": 0, "outcome": "off_lane"},
+    {"steps": 300, "deadline_misses": 0, "safe_steps": 0, "stale_replies": 0, "distance_m": 500.0, "reward": 150.0,
+     "completed": 1, "outcome": "route_complete"},
 ]
 
 
@@ -24,6 +30,7 @@ def test_summarise_rate_counts_misses_over_all_steps() -> None:
     row = summarise_rate(_report(ROWS), 20.0, 5, lock)
     assert row["deadline_ms"] == 50.0 and row["speedup_vs_wall_clock"] == 4.0
     assert row["steps"] == 400 and row["deadline_misses"] == 10 and row["deadline_miss_rate"] == 0.025
+    assert row["safe_steps"] == 4 and row["stale_replies"] == 3
     assert row["distance_m"] == 350.0 and row["reward"] == 100.0 and row["completed"] == 1
     assert row["outcomes"] == {"off_lane": 1, "route_complete": 1}
     assert row["distance_ratio_vs_host"] == 0.5 and row["reward_ratio_vs_host"] == 0.25
@@ -37,5 +44,39 @@ def test_summarise_rate_without_lockstep_has_no_lockstep_ratio() -> None:
 
 def test_markdown_row() -> None:
     row = summarise_rate(_report(ROWS), 20.0, 5, None)
-    text = markdown([row], "int8", "emulated")
-    assert "| 20 Hz (50 ms) | 4x | 10 of 400 | 2.5% | 350.0 m | 50.0% | – | 1 of 2 | 25.0% |" in text
+    text = markdown([row], "int8", "emulated", 400.0)
+    assert "| 20 Hz (50 ms) | 4x | 10 of 400 | 2.5% | 4 | 350.0 m | 50.0% | – | 1 of 2 | 25.0% |" in text
+    # a late answer no longer holds the last action for good: it is dropped, and the safe action follows
+    assert "holds the last action" not in text and "after 400 ms without one the car brakes" in text
+
+
+def _cfg(**pil):
+    cfg = from_dict(compose_params([]))
+    return dataclasses.replace(cfg, pil=dataclasses.replace(cfg.pil, **pil))
+
+
+STALL_ROW = {"outcome": "route_complete", "steps": 440, "safe_steps": 8, "first_safe_after_s": 0.6,
+             "blind_distance_m": 9.25, "distance_m": 500.4, "deadline_misses": 11, "stale_replies": 1}
+
+
+def test_stall_trial_row_and_line() -> None:
+    cfg = _cfg()
+    stall = summarise_stall({"episodes": [STALL_ROW], "stall": {"episodes_stalled": 1}}, cfg)
+    assert stall["rate_hz"] == 5.0 and stall["stall_after_s"] == 20.0 and stall["stall_s"] == 2.0 and stall["stalled"] == 1
+    assert stall["safe_steps"] == 8 and stall["first_safe_after_s"] == 0.6 and stall["blind_distance_m"] == 9.25
+    assert stall_line(stall) == (
+        "Stall trial at 5 Hz, the edge frozen for 2 s after 20 s: the safe action 0.60 s after the last fresh "
+        "answer, for 8 steps; 9.2 m driven blind, 1 stale answers dropped; the episode ended route_complete after 500.4 m.")
+    early = summarise_stall({"episodes": [{**STALL_ROW, "outcome": "off_lane", "steps": 40, "safe_steps": 0,
+                                            "first_safe_after_s": float("nan")}], "stall": {"episodes_stalled": 0}}, cfg)
+    assert stall_line(early).endswith("the episode ended (off_lane, 40 steps) before the stall.")
+    assert "Stall trial at 5 Hz" in markdown([], "int8", "emulated", 400.0, stall)
+
+
+def test_stall_trial_is_skipped_when_off_or_not_ours_to_freeze() -> None:
+    assert stall_skipped(_cfg()) is None
+    assert stall_skipped(_cfg(stall_s=0.0)) == "pil.stall_s is 0"
+    cfg = _cfg()
+    remote = dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, runtime="remote"))
+    assert "runtime=remote" in stall_skipped(remote)
+    assert stall_line({"skipped": "pil.stall_s is 0"}) == "Stall trial: skipped (pil.stall_s is 0)."

@@ -17,3 +17,7 @@ latency_frames: 100
 # tagged by a hash of what goes into it, and reuse it while that is unchanged).
 container_engine: podman
 image: ""
+# The PIL link's shared key (src/edgedrive/edge/auth.py): empty = the pipeline's own,
+# ${EDGEDRIVE_CACHE:-~/.cache/edgedrive}/keys/pil.key, created (mode 0600) when missing. For runtime=remote:
+# the key file the Pi's edge server was started with (--key-file), copied here by hand (required).
+key_file: ""

@@ -43,6 +43,10 @@ pil:
   episodes: 3  # gates.runs medians need 3 runs
   realtime_episodes: 1
   realtime_rates_hz: [50.0, 200.0]  # seconds, not minutes, of wall clock per episode
+  # the stall trial in seconds: at 5 Hz (answers arrive in time) the smoke agent's episodes last a few
+  # seconds; the edge freezes for 0.5 s after 1 s
+  stall_after_s: 1.0
+  stall_s: 0.5
 edge:
   latency_frames: 8
 seeds:

@@ -296,6 +296,11 @@ class EdgeConfig:
     """runtime=container: podman or docker."""
     image: str
     """runtime=container: the edge image to run; empty = build docker/edge.Dockerfile from this checkout."""
+    key_file: str
+    """The PIL link's shared key (``edge.auth``): empty = the pipeline's own,
+    ``${EDGEDRIVE_CACHE:-~/.cache/edgedrive}/keys/pil.key``, created (mode 0600) when missing; for
+    runtime=remote the key file the Pi's edge server was started with (required). The path may be
+    logged, the key never."""
 
 
 @dataclass
@@ -305,7 +310,8 @@ class PilConfig:
     precision: str
     """fp32, fp16 or int8: which models the edge node runs."""
     mode: str
-    """lockstep (wait for every action) or realtime (tick at realtime_hz, hold the last action when late)."""
+    """lockstep (wait for every action) or realtime (tick at realtime_hz; only an answer within its own
+    tick is applied, the last one is held when late, the safe action after safe_after_ms)."""
     episodes: int
     """Closed-loop episodes, each from the route's start."""
     deterministic: bool
@@ -321,6 +327,32 @@ class PilConfig:
     realtime_rates_hz: list[float]
     """Wall-clock tick rates of the pil_realtime stage. The env's policy_frequency is the simulated rate:
     ticking faster than it runs the simulated world faster than the wall clock (a tighter deadline)."""
+    safe_after_ms: float
+    """Real-time mode: after this long (wall clock) without a fresh answer the car applies the safe action
+    (full brake, steering straight) until one arrives."""
+    abort_after_s: float
+    """Real-time mode: after this long without any answer the edge is lost: the episode fails (edge_lost)."""
+    stall_rate_hz: float
+    """pil_realtime's stall trial: the tick rate of its one episode."""
+    stall_after_s: float
+    """Stall trial: the edge process is frozen (SIGSTOP) this long into the episode..."""
+    stall_s: float
+    """...for this long (then SIGCONT); 0 disables the trial. Must be shorter than abort_after_s."""
+
+    def check(self) -> None:
+        """ConfigError naming the key of a fail-safe or stall-trial value out of range."""
+        if not (math.isfinite(self.safe_after_ms) and self.safe_after_ms > 0):
+            raise ConfigError(f"pil.safe_after_ms must be a finite number > 0, got {self.safe_after_ms!r}")
+        if not (math.isfinite(self.abort_after_s) and self.abort_after_s * 1e3 > self.safe_after_ms):
+            raise ConfigError(f"pil.abort_after_s ({self.abort_after_s!r}) must be finite and longer than "
+                              f"pil.safe_after_ms ({self.safe_after_ms} ms)")
+        if not (math.isfinite(self.stall_rate_hz) and self.stall_rate_hz > 0):
+            raise ConfigError(f"pil.stall_rate_hz must be a finite number > 0, got {self.stall_rate_hz!r}")
+        if not (math.isfinite(self.stall_after_s) and self.stall_after_s >= 0):
+            raise ConfigError(f"pil.stall_after_s must be a finite number >= 0, got {self.stall_after_s!r}")
+        if not (math.isfinite(self.stall_s) and 0 <= self.stall_s < self.abort_after_s):
+            raise ConfigError(f"pil.stall_s must lie in [0, pil.abort_after_s = {self.abort_after_s}) (the trial "
+                              f"tests the safe action, not the abort), got {self.stall_s!r}")
 
 
 @dataclass
@@ -592,6 +624,7 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(
             f"pil.realtime_episodes must lie in [1, dataset.episodes = {cfg.dataset.episodes}], got {cfg.pil.realtime_episodes}"
         )
+    cfg.pil.check()
     rates = cfg.pil.realtime_rates_hz
     if not rates or not all(math.isfinite(r) and r > 0 for r in rates) or len(set(rates)) != len(rates):
         raise ConfigError(f"pil.realtime_rates_hz must be distinct rates > 0, got {rates}")

@@ -370,8 +370,9 @@ def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequenc
     cmd = [*engine_prefix(engine), "run", "--rm", "-i", "--network", "host", "--platform", PLATFORMS["arm64"]]
     if engine == "podman":
         cmd += ulimit_args()
-    elif any(b.writable for b in binds):
-        # docker has no U: run as the host user who owns the writable bind (the image's user is 10001)
+    elif any(b.writable or b.secret for b in binds):
+        # docker has no U: run as the host user who owns the writable or secret bind (the image's user
+        # is 10001, and a key file is readable by its owner only)
         cmd += ["--user", f"{os.getuid()}:{os.getgid()}"]
     for key, value in {"QEMU_CPU": cfg.qemu_cpu, **(env or {})}.items():
         cmd += ["--env", f"{key}={value}"]
@@ -380,8 +381,12 @@ def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequenc
         if bind.guest == GUEST_EDGE:  # the image carries its own edge code
             continue
         # The image runs as a non-root user: podman's U hands a writable bind (a stage's temporary
-        # work folder) to that user; with docker the container runs as the folder's owner instead.
-        mode = ("rw,U" if engine == "podman" else "rw") if bind.writable else "ro"
+        # work folder) or a secret one (a private copy of the key file, mode 0600) to that user; with
+        # docker the container runs as the file's owner instead.
+        if bind.writable or bind.secret:
+            mode = ("rw" if bind.writable else "ro") + (",U" if engine == "podman" else "")
+        else:
+            mode = "ro"
         cmd += ["--volume", f"{bind.host}:{bind.guest}:{mode}"]
     return [*cmd, "--entrypoint", program, image, *argv]
 

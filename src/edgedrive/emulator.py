@@ -113,14 +113,20 @@ class Bind(NamedTuple):
     host: Path
     guest: str
     writable: bool = False
+    secret: bool = False
+    """Read-only, and readable by the node's own user only (a key file): the container runtime hands it
+    to the image's user (podman ``U``; docker runs as the file's owner)."""
 
 
 def parse_binds(binds: Mapping[Path | str, str] | None) -> list[Bind]:
-    """``{host: guest}``, read-only unless the guest path ends in ``:rw`` (``:ro`` is also accepted)."""
+    """``{host: guest}``, read-only unless the guest path ends in ``:rw`` (``:ro`` is also accepted;
+    ``:secret`` is read-only and for the node's user alone, see :class:`Bind`)."""
     out = []
     for host, guest in (binds or {}).items():
-        writable = False
-        if guest.endswith((":rw", ":ro")):
+        writable = secret = False
+        if guest.endswith(":secret"):
+            guest, secret = guest[: -len(":secret")], True
+        elif guest.endswith((":rw", ":ro")):
             guest, mode = guest[:-3], guest[-2:]
             writable = mode == "rw"
         if not guest.startswith("/"):
@@ -128,7 +134,7 @@ def parse_binds(binds: Mapping[Path | str, str] | None) -> list[Bind]:
         host = Path(host).resolve()
         if not host.exists():
             raise FileNotFoundError(f"bind source {host} does not exist")
-        out.append(Bind(host, guest.rstrip("/") or "/", writable))
+        out.append(Bind(host, guest.rstrip("/") or "/", writable, secret))
     return out
 
 
