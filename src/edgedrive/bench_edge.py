@@ -1,7 +1,8 @@
 """The deployment benchmark (figures, not tests), in one run:
 
   * protocol overhead: serialise + loopback round trip of one 80x160x3 frame against an edge server with a
-    trivial model on the host (target ≤ 1 ms per step);
+    trivial model on the host (target ≤ 1 ms per step), over a plain and an authenticated link (edge.auth:
+    every frame sealed), alternated in blocks, and their ratio;
   * for each precision's bundle (``paths.onnx``, from ``dvc repro``): encoder + actor latency per frame on
     the emulated Pi and on the host, and the emulated INT8/FP32 and FP16/FP32 ratios;
   * the instruction counter (:mod:`edgedrive.insn_count`) on the INT8 bundle: guest instructions per frame
@@ -17,6 +18,7 @@ Logged to MLflow as run ``bench_edge``. Emulated figures are labelled emulated: 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -34,8 +36,11 @@ from edgedrive.stats import median_spread
 TARGET_PROTOCOL_MS = 1.0
 
 
-def protocol_overhead(cfg: Config, steps: int) -> dict[str, float]:
-    """Median ms per step of serialise / round trip / edge compute / communication against a trivial model."""
+def protocol_overhead(cfg: Config, steps: int, block: int = 50) -> dict[str, float]:
+    """Median ms per step of serialise / round trip / edge compute / communication against a trivial model,
+    over a plain link and an authenticated one (handshake done, every frame sealed): the two servers run
+    side by side and the steps alternate between them in blocks, so the machine's load falls on both
+    alike; the cost of authentication is their ratio in this one run."""
     from edgedrive.trivial_models import actor_graph, encoder_graph, save
 
     rng = np.random.default_rng(0)
@@ -47,14 +52,28 @@ def protocol_overhead(cfg: Config, steps: int) -> dict[str, float]:
         edge = dataclasses.replace(cfg.edge, runtime="host", port=0)
         pixels = rng.integers(0, 256, (80, 160, 3), dtype=np.uint8)
         nav = rng.normal(size=5).astype(np.float32)
-        timings: dict[str, list[float]] = {}
-        with EdgeNode(edge, root, sigma=0.2, seed=0, deterministic=True) as node, client_for(node, edge) as client:
-            for i in range(steps + 20):
-                _, _, t = client.request(pixels, nav)
-                if i >= 20:  # warm-up steps are not counted
-                    for key, value in t.items():
-                        timings.setdefault(key, []).append(value * 1e3)
-    return {f"protocol/{k}_ms_median": float(np.median(v)) for k, v in timings.items()}
+        timings: dict[str, dict[str, list[float]]] = {"plain": {}, "auth": {}}
+        with contextlib.ExitStack() as stack:
+            clients = {}
+            for mode in ("plain", "auth"):
+                node = stack.enter_context(EdgeNode(edge, root, sigma=0.2, seed=0, deterministic=True,
+                                                    authenticate=mode == "auth"))
+                clients[mode] = stack.enter_context(client_for(node, edge))
+            for client in clients.values():  # warm-up steps are not counted
+                for _ in range(20):
+                    client.request(pixels, nav)
+            rounds = max(1, -(-steps // block))
+            for r in range(rounds):
+                for mode in (("plain", "auth") if r % 2 == 0 else ("auth", "plain")):
+                    for _ in range(block):
+                        _, _, t = clients[mode].request(pixels, nav)
+                        for key, value in t.items():
+                            timings[mode].setdefault(key, []).append(value * 1e3)
+    out = {f"protocol/{k}_ms_median": float(np.median(v)) for k, v in timings["plain"].items()}
+    out.update({f"protocol/auth_{k}_ms_median": float(np.median(v)) for k, v in timings["auth"].items()})
+    out["protocol/auth_cost_ratio"] = out["protocol/auth_loop_ms_median"] / out["protocol/loop_ms_median"]
+    out["protocol/auth_added_ms"] = out["protocol/auth_loop_ms_median"] - out["protocol/loop_ms_median"]
+    return out
 
 
 def bundle_latencies(cfg: Config, pixels: np.ndarray, nav: np.ndarray, frames: int) -> dict[str, float]:
@@ -122,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     overhead = figures["protocol/loop_ms_median"]
     print(f"protocol overhead per step (host loopback): {overhead:.3f} ms, target <= {TARGET_PROTOCOL_MS} ms: "
           f"{'met' if overhead <= TARGET_PROTOCOL_MS else 'NOT met'}")
+    print(f"authenticated link: {figures['protocol/auth_loop_ms_median']:.3f} ms per step, "
+          f"{figures['protocol/auth_cost_ratio']:.2f}x the plain link in this run "
+          f"(+{figures['protocol/auth_added_ms']:.3f} ms)")
     print("(emulated = qemu-user Cortex-A72 on this host: not Raspberry Pi timings; count/ = arm64 guest "
           "instructions under qemu, which the host's load does not move)")
     import mlflow
