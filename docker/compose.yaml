@@ -4,13 +4,30 @@
 #   docker run --privileged --rm tonistiigi/binfmt --install arm64     # once per host: qemu in binfmt_misc
 #   docker compose -f docker/compose.yaml up -d mlflow                 # PostgreSQL + MLflow on :5000
 #   docker compose -f docker/compose.yaml run --rm pipeline            # dvc repro, logged to the server
-#   docker compose -f docker/compose.yaml --profile pil up -d edge     # the edge node, serving the candidate
+#
+# The PIL link is authenticated: the edge node and the pipeline hold the same key, the host's
+# ${EDGE_KEY_DIR:-~/.cache/edgedrive/keys}/pil.key (mounted read-only into both). Create it once on the
+# host, before the stack mounts the folder (mode 0600; an existing key is kept); the host commands below
+# run in `bash scripts/dev shell`:
+#   python -c 'import os; from edgedrive.edge.auth import create_key_file as c; c(os.path.expanduser("~/.cache/edgedrive/keys/pil.key"))'
+# A key file readable by anyone else is refused, so the edge container runs as the key's owner:
+#   export EDGE_UID=$(stat -c %u ~/.cache/edgedrive/keys/pil.key)
+# The edge node serves only a bundle whose manifest carries its MAC under the key (--manifest-mac,
+# ${EDGE_MANIFEST_MAC:-/models/manifest.mac}), and publishes its port on the host's loopback only.
+#
+# PIL on the candidate (models/onnx/int8, a DVC output: its MAC is kept beside the key, so the output
+# stays as the stage wrote it):
+#   python -m edgedrive sign-bundle models/onnx/int8 --key-file ~/.cache/edgedrive/keys/pil.key \
+#     --out ~/.cache/edgedrive/keys/candidate.mac
+#   EDGE_MANIFEST_MAC=/keys/candidate.mac docker compose -f docker/compose.yaml --profile pil up -d edge
 #   docker compose -f docker/compose.yaml run --rm pipeline sh -c \
-#     'python -m edgedrive compose edge.runtime=remote edge.host=edge edge.port=7000 && dvc repro pil'
+#     'python -m edgedrive compose edge.runtime=remote edge.host=edge edge.port=7000 edge.key_file=/root/.cache/edgedrive/keys/pil.key && dvc repro pil'
 #
 # Serving the champion (what a Pi runs): deploy resolves models:/edgedrive-int8@champion and refuses a
-# version whose recomputed verdict fails, whoever set the alias; the edge node then serves that bundle.
-#   docker compose -f docker/compose.yaml run --rm pipeline python -m edgedrive deploy   # -> models/deployed/int8
+# version whose recomputed verdict fails, whoever set the alias; with --key-file it writes the bundle's
+# manifest.mac too (without it, the edge node refuses the bundle); the edge node then serves that bundle.
+#   docker compose -f docker/compose.yaml run --rm pipeline \
+#     python -m edgedrive deploy --key-file /root/.cache/edgedrive/keys/pil.key   # -> models/deployed/int8
 #   EDGE_BUNDLE=../models/deployed/int8 docker compose -f docker/compose.yaml --profile pil up -d edge
 #
 # One person needs none of this: `bash scripts/dev repro` uses a local SQLite store (README).
@@ -83,6 +100,8 @@ services:
     volumes:
       - ..:/work
       - edgedrive-cache:/root/.cache/edgedrive
+      # the PIL link's key (edge.key_file), the same the edge node holds
+      - ${EDGE_KEY_DIR:-~/.cache/edgedrive/keys}:/root/.cache/edgedrive/keys:ro
     working_dir: /work
     user: "0"
     privileged: true
@@ -103,13 +122,29 @@ services:
     platform: linux/arm64
     environment:
       QEMU_CPU: cortex-a72
+    # the key file's owner (its mode is 0600); the image's own user otherwise
+    user: "${EDGE_UID:-10001}"
     volumes:
       # the PIL stage gates the candidate (models/onnx/int8); a deployment serves models/deployed/int8
       - ${EDGE_BUNDLE:-../models/onnx/int8}:/models:ro
+      - ${EDGE_KEY_DIR:-~/.cache/edgedrive/keys}:/keys:ro
       # onnxruntime segfaults on the host's x86 cpuinfo under qemu-user: show it a Pi 4's
       - ./pi4-cpuinfo:/proc/cpuinfo:ro
+    # the image's command, plus where the manifest's MAC is: a candidate's lies beside the key
+    command:
+      - --bundle
+      - /models
+      - --manifest-mac
+      - ${EDGE_MANIFEST_MAC:-/models/manifest.mac}
+      - --key-file
+      - /keys/pil.key
+      - --host
+      - 0.0.0.0
+      - --port
+      - "7000"
+    # the pipeline reaches it on the stack's network (edge:7000); the host, on its loopback only
     ports:
-      - "7000:7000"
+      - "127.0.0.1:7000:7000"
     profiles: ["pil"]
     restart: on-failure
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -131,9 +133,34 @@ def test_compose_stack_wiring():
     assert edge["platform"] == "linux/arm64" and edge["environment"]["QEMU_CPU"] == "cortex-a72"
     assert all(v.endswith(":ro") for v in edge["volumes"])
     assert (ROOT / "docker/pi4-cpuinfo").read_text() == PI4_CPUINFO
+    # the authenticated link: published on the host's loopback only, the key mounted into the edge node
+    # and the pipeline alike, and a candidate's MAC selectable without touching the DVC output
+    assert edge["ports"] == ["127.0.0.1:7000:7000"]
+    keys = "${EDGE_KEY_DIR:-~/.cache/edgedrive/keys}"
+    assert f"{keys}:/keys:ro" in edge["volumes"]
+    assert f"{keys}:/root/.cache/edgedrive/keys:ro" in services["pipeline"]["volumes"]
+    assert edge["command"] == ["--bundle", "/models", "--manifest-mac", "${EDGE_MANIFEST_MAC:-/models/manifest.mac}",
+                               *_dockerfile_instruction("CMD")[2:]]
+    assert edge["user"] == "${EDGE_UID:-10001}"  # the key file's owner: a key others may read is refused
+    header = (ROOT / "docker/compose.yaml").read_text().split("\nname:")[0]
+    assert "edge.key_file=/root/.cache/edgedrive/keys/pil.key" in header
+    assert "--out ~/.cache/edgedrive/keys/candidate.mac" in header and "EDGE_MANIFEST_MAC=/keys/candidate.mac" in header
+    assert "deploy --key-file" in header
     for service in services.values():
         if "build" in service:
             assert (ROOT / service["build"]["dockerfile"]).is_file()
+
+
+def _dockerfile_instruction(name: str) -> list[str]:
+    """The JSON (exec) form of the edge Dockerfile's last ``name`` instruction."""
+    lines = [line for line in (ROOT / "docker/edge.Dockerfile").read_text().splitlines() if line.startswith(f"{name} ")]
+    return json.loads(lines[-1][len(name) + 1:])
+
+
+def test_edge_image_serves_every_interface_only_with_the_key():
+    assert _dockerfile_instruction("CMD") == ["--bundle", "/models", "--key-file", "/keys/pil.key", "--host", "0.0.0.0", "--port", "7000"]
+    assert _dockerfile_instruction("VOLUME") == ["/models", "/keys"]
+    assert _dockerfile_instruction("ENTRYPOINT") == ["python", "-m", "edgedrive.edge.server"]
 
 
 # ---- real images, real containers ---------------------------------------------------------------------
@@ -176,6 +203,7 @@ def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packa
     assert meta["Config"]["User"] == "10001"
     assert "7000/tcp" in meta["Config"]["ExposedPorts"]
     assert meta["Config"]["Entrypoint"] == ["python", "-m", "edgedrive.edge.server"]
+    assert meta["Config"]["Cmd"] == _dockerfile_instruction("CMD") and set(meta["Config"]["Volumes"]) == {"/models", "/keys"}
     health = meta.get("Healthcheck") or meta["Config"].get("Healthcheck")  # podman: top level
     assert health and health["Test"][-3:] == ["python", "-m", "edgedrive.edge.health"]
     script = (
@@ -198,6 +226,101 @@ def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packa
     cmd = containers.run_command(cfg, edge_image["tag"], ["-m", "edgedrive.edge.health"], [])
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert proc.returncode == 1 and "nothing listens on port 7000" in proc.stderr
+
+
+def _signed_bundle(directory: Path, keys: Path) -> Path:
+    """A world-readable bundle of the trivial models, its manifest signed with a new key in ``keys``."""
+    from edgedrive import bundle
+    from edgedrive.bundle_signing import sign_bundle
+    from edgedrive.edge import auth
+    from edgedrive.trivial_models import actor_graph, encoder_graph, save
+
+    directory.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    save(encoder_graph(rng), directory / bundle.ENCODER_FILE)
+    save(actor_graph(rng), directory / bundle.ACTOR_FILE)
+    bundle.write_manifest(directory, "int8", 95, [80, 160, 3], 0.2, {"vae_sha256": "0" * 64, "policy_sha256": "1" * 64})
+    sign_bundle(directory, auth.create_key_file(keys / "pil.key"))
+    return directory
+
+
+def _serve(image: str, name: str, binds: list[str], argv: list[str], timeout: float = 300):
+    """Run the edge image as compose does (its entrypoint; ``argv`` or, if empty, its default command) on
+    the host's network; return (the process, its output up to the READY line, or all of it if it exited)."""
+    import selectors
+
+    cmd = [*containers.engine_prefix("podman"), "run", "--rm", "--name", name, "--network", "host",
+           "--platform", "linux/arm64", *containers.ulimit_args(), "--env", "QEMU_CPU=cortex-a72",
+           "--volume", f"{containers.pi_cpuinfo()}:/proc/cpuinfo:ro"]
+    for bind in binds:
+        cmd += ["--volume", bind]
+    proc = subprocess.Popen([*cmd, image, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            stdin=subprocess.DEVNULL)
+    output, deadline = [], time.monotonic() + timeout
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while time.monotonic() < deadline and sel.select(timeout=deadline - time.monotonic()):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            output.append(line)
+            if line.startswith("READY "):
+                break
+    return proc, "".join(output)
+
+
+def _stop(proc, name: str) -> None:
+    if proc.poll() is None:
+        _podman("stop", "--time", "10", name, timeout=120)
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        _podman("rm", "--force", name, timeout=120)
+        proc.wait(timeout=60)
+
+
+@pytest.mark.slow
+def test_edge_image_serves_a_signed_bundle_with_the_key_and_refuses_another_keys_mac(edge_image, tmp_path):
+    """The champion flow (the image's default command, manifest.mac in the bundle) and the candidate flow
+    (compose's command, the MAC beside the key); a MAC under another key keeps the server from starting.
+    The key stays 0600: podman's U hands the copy in tmp_path to the image's user (10001)."""
+    from edgedrive.edge import auth
+    from edgedrive.edge.health import is_listening
+
+    if is_listening(7000):
+        pytest.skip("something on this host already listens on port 7000 (the image's port)")
+    keys = tmp_path / "keys"
+    bundle = _signed_bundle(tmp_path / "int8", keys)
+    key = auth.load_key(keys / "pil.key")
+    shutil.copy(bundle / auth.MANIFEST_MAC, keys / "candidate.mac")
+    mounts = [f"{bundle}:/models:ro", f"{keys}:/keys:ro,U"]
+    compose = yaml.safe_load((ROOT / "docker/compose.yaml").read_text())["services"]["edge"]["command"]
+    runs = {
+        "champion": [],  # the image's CMD: /models/manifest.mac
+        "candidate": [a.replace("${EDGE_MANIFEST_MAC:-/models/manifest.mac}", "/keys/candidate.mac") for a in compose],
+    }
+    for flow, argv in runs.items():
+        if flow == "candidate":
+            (bundle / auth.MANIFEST_MAC).unlink()  # so only --manifest-mac can make it start
+        name = f"edgedrive-edge-test-{flow}-{os.getpid()}"
+        proc, output = _serve(edge_image["tag"], name, mounts, argv)
+        try:
+            assert output.splitlines()[-1:] and output.splitlines()[-1].startswith("READY 0.0.0.0 7000"), output[-3000:]
+            health = _podman("exec", name, "python", "-m", "edgedrive.edge.health", timeout=120)
+            assert health.returncode == 0, health.stderr  # the HEALTHCHECK works under the key
+            assert key.hex() not in output
+        finally:
+            _stop(proc, name)
+    # signed with another key: refused before listening
+    other = auth.load_key(auth.create_key_file(tmp_path / "other" / "pil.key"))
+    (keys / "candidate.mac").write_text(auth.manifest_mac(other, (bundle / "manifest.json").read_bytes()) + "\n")
+    name = f"edgedrive-edge-test-refused-{os.getpid()}"
+    proc, output = _serve(edge_image["tag"], name, mounts, runs["candidate"])
+    try:
+        assert "READY" not in output and "not authenticated" in output, output[-3000:]
+        assert proc.wait(timeout=120) != 0
+    finally:
+        _stop(proc, name)
 
 
 @pytest.mark.slow

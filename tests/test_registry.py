@@ -24,6 +24,7 @@ import pytest
 import yaml
 
 from conftest import _run
+from edgedrive.edge import auth
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,7 +221,96 @@ def test_deploy_writes_the_champions_checked_bundle(gated_on_server, mlflow_serv
     assert deployed["version"] == champion and len(deployed["verdicts"]) == 3
     for name in ("encoder.onnx", "actor.onnx", "manifest.json"):
         assert (out / name).read_bytes() == (repo / "models/onnx/int8" / name).read_bytes()
+    assert not (out / auth.MANIFEST_MAC).exists() and "an edge node holding a key refuses" in proc.stdout
     assert _cli(repo, mlflow_server, "deploy", "--model", "models:/edgedrive-fp32@candidate", "--out", str(tmp_path / "x")).returncode == 1
+
+
+def test_deploy_with_a_key_signs_the_deployed_manifest(gated_on_server, mlflow_server, tmp_path):
+    key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")
+    key = auth.load_key(key_file)
+    out = tmp_path / "deployed"
+    proc = _cli(gated_on_server, mlflow_server, "deploy", "--out", str(out), "--key-file", str(key_file))
+    assert proc.returncode == 0, proc.stderr
+    auth.check_manifest_mac(key, (out / "manifest.json").read_bytes(), (out / auth.MANIFEST_MAC).read_text(), "deployed")
+    assert (out / auth.MANIFEST_MAC).stat().st_mode & 0o777 == 0o644  # the edge node may run as another user
+    assert auth.key_id(key) in proc.stdout and key.hex() not in proc.stdout + proc.stderr
+    # a key file others may read is refused before anything is downloaded, and nothing is written
+    loose = tmp_path / "loose.key"
+    loose.write_text(key.hex() + "\n")
+    loose.chmod(0o644)
+    refused = _cli(gated_on_server, mlflow_server, "deploy", "--out", str(tmp_path / "x"), "--key-file", str(loose))
+    assert refused.returncode == 1 and "chmod 600" in refused.stderr and not (tmp_path / "x").exists()
+    assert key.hex() not in refused.stdout + refused.stderr
+
+
+# ---- sign-bundle: the candidate's MAC, for an edge node holding the key ------------------------------
+def _bundle(directory: Path) -> Path:
+    """A bundle whose files are stand-ins (verify_bundle hashes them, nothing parses them)."""
+    from edgedrive import bundle
+
+    directory.mkdir(parents=True)
+    for name in bundle.FILES:
+        (directory / name).write_bytes(os.urandom(256))
+    bundle.write_manifest(directory, "int8", 8, [64, 64, 3], 0.2, {"vae_sha256": "0" * 64, "policy_sha256": "1" * 64})
+    return directory
+
+
+def test_sign_bundle_writes_a_mac_the_edge_accepts_and_never_prints_the_key(tmp_path, capsys):
+    from edgedrive.__main__ import main
+
+    directory = _bundle(tmp_path / "int8")
+    key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")
+    key = auth.load_key(key_file)
+    assert main(["sign-bundle", str(directory), "--key-file", str(key_file)]) == 0
+    out, err = capsys.readouterr()
+    manifest = (directory / "manifest.json").read_bytes()
+    auth.check_manifest_mac(key, manifest, (directory / auth.MANIFEST_MAC).read_text(), "signed")
+    assert (directory / auth.MANIFEST_MAC).read_text().endswith("\n")
+    assert auth.key_id(key) in out and key.hex() not in out + err
+    # --out: the candidate's MAC kept beside the key, the bundle (a DVC output) left as it was
+    elsewhere = tmp_path / "keys" / "candidate.mac"
+    (directory / auth.MANIFEST_MAC).unlink()
+    assert main(["sign-bundle", str(directory), "--key-file", str(key_file), "--out", str(elsewhere)]) == 0
+    auth.check_manifest_mac(key, manifest, elsewhere.read_text(), "candidate")
+    assert sorted(p.name for p in directory.iterdir()) == ["actor.onnx", "encoder.onnx", "manifest.json"]
+    assert sorted(p.name for p in elsewhere.parent.iterdir()) == ["candidate.mac", "pil.key"]  # no temporary left
+    other = auth.load_key(auth.create_key_file(tmp_path / "other" / "pil.key"))
+    with pytest.raises(auth.ManifestNotAuthenticated):
+        auth.check_manifest_mac(other, manifest, elsewhere.read_text(), "candidate")
+    assert key.hex() not in "".join(capsys.readouterr())
+
+
+@pytest.mark.parametrize("damage", ["changed file", "missing file", "no manifest"])
+def test_sign_bundle_refuses_a_bundle_whose_files_do_not_match(tmp_path, capsys, damage):
+    from edgedrive.__main__ import main
+
+    directory = _bundle(tmp_path / "int8")
+    key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")
+    if damage == "changed file":
+        data = bytearray((directory / "actor.onnx").read_bytes())
+        data[0] ^= 0xFF
+        (directory / "actor.onnx").write_bytes(bytes(data))
+    elif damage == "missing file":
+        (directory / "encoder.onnx").unlink()
+    else:
+        (directory / "manifest.json").unlink()
+    assert main(["sign-bundle", str(directory), "--key-file", str(key_file)]) == 1
+    out, err = capsys.readouterr()
+    assert {"changed file": "actor.onnx", "missing file": "encoder.onnx", "no manifest": "manifest.json"}[damage] in err
+    assert not (directory / auth.MANIFEST_MAC).exists()
+    assert auth.load_key(key_file).hex() not in out + err
+
+
+def test_sign_bundle_refuses_an_unsafe_key_file_without_printing_it(tmp_path, capsys):
+    from edgedrive.__main__ import main
+
+    directory = _bundle(tmp_path / "int8")
+    key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")
+    key_file.chmod(0o640)
+    assert main(["sign-bundle", str(directory), "--key-file", str(key_file)]) == 1
+    out, err = capsys.readouterr()
+    assert "chmod 600" in err and key_file.read_text().strip() not in out + err
+    assert not (directory / auth.MANIFEST_MAC).exists()
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,10 @@
   compose [OVERRIDES...] [--out params.yaml]   compose conf/ with Hydra into params.yaml
   bench [ARGS...]                              simulator and training throughput (see edgedrive.bench)
   promote VERSION [--precision int8]           alias "champion" on a version whose recomputed verdict passes
-  deploy [--model URI] [--out DIR]             the bundle of a registered version (default @champion), checked
+  deploy [--model URI] [--out DIR] [--key-file K]
+                                               the bundle of a registered version (default @champion), checked;
+                                               with a key, signed (manifest.mac)
+  sign-bundle DIR --key-file K [--out FILE]    the manifest.mac an edge node holding the key requires
   versions                                     every registered version side by side
 """
 
@@ -31,6 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     dep.add_argument("--model", default="models:/edgedrive-int8@champion", help="models:/NAME@ALIAS or models:/NAME/VERSION")
     dep.add_argument("--out", default="models/deployed/int8", help="bundle directory the edge node serves (--bundle)")
     dep.add_argument("--tracking-uri", default=None, help=uri_help)
+    dep.add_argument("--key-file", default=None,
+                     help="the PIL link's key: also write manifest.mac, the manifest's MAC under it (without it, "
+                          "no manifest.mac, and an edge node started with --key-file refuses the bundle)")
+    sign = sub.add_parser("sign-bundle", help="write a bundle's manifest.mac for an edge node holding the key, "
+                                              "after checking the bundle's files against its manifest")
+    sign.add_argument("bundle", metavar="DIR", help="bundle directory (manifest.json, encoder.onnx, actor.onnx)")
+    sign.add_argument("--key-file", required=True, help="the PIL link's key file (mode 0600); never printed")
+    sign.add_argument("--out", default=None,
+                      help="where to write the MAC (default: DIR/manifest.mac; the edge server's --manifest-mac)")
     ver = sub.add_parser("versions", help="the registry side by side: verdicts, RMSE, counts, Pi 4 band, vs champion")
     ver.add_argument("--tracking-uri", default=None, help=uri_help)
     if argv[:1] == ["bench"]:
@@ -48,8 +60,22 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print(f"wrote {args.out}")
+    if args.command == "sign-bundle":
+        return _sign_bundle_command(args)
     if args.command in ("promote", "deploy", "versions"):
         return _registry_command(args)
+    return 0
+
+
+def _sign_bundle_command(args) -> int:
+    from edgedrive.bundle_signing import sign_bundle
+    from edgedrive.stage import StageError
+
+    try:
+        print(sign_bundle(args.bundle, args.key_file, args.out))
+    except StageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -64,7 +90,7 @@ def _registry_command(args) -> int:
         if args.command == "promote":
             print(registry.promote(args.version, args.precision, uri))
         elif args.command == "deploy":
-            print(registry.deploy(args.model, args.out, uri))
+            print(registry.deploy(args.model, args.out, uri, key_file=args.key_file))
         else:
             import mlflow
 

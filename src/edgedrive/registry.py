@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edgedrive import atomic, bundle, tracking
+from edgedrive.bundle_signing import load_signing_key, write_manifest_mac
+from edgedrive.edge import auth
 from edgedrive.figures import Figure, bundle_size_figure
 from edgedrive.gates import GATED, Champion, Verdict, gate_markdown, gate_metrics, verdicts_from_metrics
 from edgedrive.stage import StageError
@@ -279,12 +281,14 @@ def resolve(client, uri: str):
         raise StageError(f"model {uri!r}: {exc}") from None
 
 
-def deploy(uri: str, out: str | Path, tracking_uri: str | None = None) -> str:
+def deploy(uri: str, out: str | Path, tracking_uri: str | None = None, key_file: str | Path | None = None) -> str:
     """Write the bundle of the version ``uri`` names into ``out`` (for the edge node: ``--bundle out``),
     after checking its recomputed verdict and that its files' sha256 are the ones its gate run
-    recorded; refuse otherwise. ``out`` is replaced whole, or left as it was."""
+    recorded; refuse otherwise. With ``key_file``, also its ``manifest.mac`` under that key (an edge
+    node holding a key refuses a bundle without one). ``out`` is replaced whole, or left as it was."""
     import mlflow
 
+    key = None if key_file is None else load_signing_key(key_file)  # before any download: fail early
     client = mlflow.MlflowClient(tracking_uri=tracking_uri)
     mv = resolve(client, uri)
     check = verify(client, mv)
@@ -310,10 +314,15 @@ def deploy(uri: str, out: str | Path, tracking_uri: str | None = None) -> str:
             atomic.write_json(staged / "deployed.json", {"model": mv.name, "version": str(mv.version), "uri": uri,
                                                           "run_id": check.run_id,
                                                           "verdicts": [v.record() for v in check.verdicts]})
+            if key is not None:
+                write_manifest_mac(staged, key)
             for path in staged.iterdir():
                 path.chmod(0o644)
             staged.chmod(0o755)
-    return f"deployed {mv.name} version {mv.version} ({uri}) to {out}: {len(check.verdicts)} gates pass, files match run {check.run_id}"
+    signed = (f"manifest signed with key {auth.key_id(key)}" if key is not None
+              else "no manifest.mac (an edge node holding a key refuses this bundle)")
+    return (f"deployed {mv.name} version {mv.version} ({uri}) to {out}: {len(check.verdicts)} gates pass, files match "
+            f"run {check.run_id}; {signed}")
 
 
 VERSION_COLUMNS = ("model", "version", "aliases", "verdict", "RMSE vs fp32", "insns/frame", "est. Pi 4 ms",
