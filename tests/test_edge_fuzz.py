@@ -186,10 +186,19 @@ def overflowing_dims(rng, seq, pool):
         dims[(huge + int(rng.integers(1, ndim))) % ndim] = 0  # empty, yet numpy could not shape it
     dtype = int(rng.integers(1, 3))
     block = struct.pack("<B3x", 2) + struct.pack(f"<BBH{ndim}I", dtype, ndim, 0, *dims)
-    if rng.random() < 0.5:
+    with_nav = rng.random() < 0.5
+    if with_nav:
         block += struct.pack("<BBHI", 2, 1, 0, NAV) + np.zeros(NAV, np.float32).tobytes()
     frame = p.encode_frame(p.MessageType.OBSERVATION, seq, block)
-    return Case("overflowing_dims", frame, error(seq, p.ErrorCode.BAD_ARRAY_DESCRIPTOR))
+    # An empty array (a 0 dim) decodes when numpy can address its shape (the other dims' product fits
+    # intp): then the block's second array, and then the observation's dtype and shape checks decide.
+    itemsize = 1 if dtype == 1 else 4
+    nonzero = int(np.prod([max(d, 1) for d in dims], dtype=object))
+    if 0 not in dims or nonzero * itemsize > np.iinfo(np.intp).max or not with_nav:
+        code = p.ErrorCode.BAD_ARRAY_DESCRIPTOR
+    else:
+        code = p.ErrorCode.DTYPE_MISMATCH if dtype != 1 else p.ErrorCode.SHAPE_MISMATCH
+    return Case("overflowing_dims", frame, error(seq, code))
 
 
 def non_finite_nav(rng, seq, pool):
