@@ -7,6 +7,12 @@ environment overrides it (a team server).
 A pipeline run is named by ``EDGEDRIVE_PIPELINE_RUN`` when set, else by the ``dvc`` process that started
 the stage (its start time and pid: every stage of one ``dvc repro`` shares it), else by the stage's own
 process (a stage run by hand is a pipeline run of one stage). Run names say which: ``gate · <key>``.
+
+The ``dvc`` process is *identified* exactly (boot id, pid, start time in clock ticks since boot), never by
+its wall-clock start time: that is ``btime + ticks / HZ``, and the kernel's ``btime`` in ``/proc/stat`` moves
+by a second between reads (it is recomputed from the adjusted clock), so two stages of one ``dvc repro``
+could name it ``…-054219-…`` and ``…-054220-…``. The first stage records the identity on the parent run with
+its readable key; later stages find the parent by the identity and take the key from it.
 """
 
 from __future__ import annotations
@@ -47,53 +53,83 @@ def _is_dvc(cmdline: list[str]) -> bool:
     return "dvc" in names or (len(cmdline) > 2 and cmdline[1:3] == ["-m", "dvc"])
 
 
-def dvc_ancestor(proc: Path = Path("/proc"), pid: int | None = None, depth: int = 8) -> tuple[int, float] | None:
-    """(pid, start time as a Unix time) of the nearest ``dvc`` process above this one, or None."""
+ORIGIN_TAG = "edgedrive.pipeline_origin"
+"""The exact identity of the process a pipeline run is named for (see the module's docstring)."""
+
+
+def dvc_ancestor(proc: Path = Path("/proc"), pid: int | None = None, depth: int = 8) -> tuple[int, int] | None:
+    """(pid, start time in clock ticks since boot) of the nearest ``dvc`` process above this one, or None."""
     try:
-        boot = next(float(line.split()[1]) for line in (proc / "stat").read_text().splitlines() if line.startswith("btime"))
-        ticks = os.sysconf("SC_CLK_TCK")
         pid = os.getppid() if pid is None else pid
         for _ in range(depth):
             if pid <= 1:
                 return None
-            stat = (proc / str(pid) / "stat").read_text()
-            fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
+            fields = _stat_fields(proc, pid)
             cmdline = (proc / str(pid) / "cmdline").read_bytes().split(b"\0")
             if _is_dvc([a.decode(errors="replace") for a in cmdline if a]):
-                return pid, boot + int(fields[19]) / ticks  # field 22: starttime in clock ticks since boot
+                return pid, int(fields[19])  # field 22: starttime in clock ticks since boot
             pid = int(fields[1])  # field 4: ppid
-    except (OSError, ValueError, StopIteration):
+    except (OSError, ValueError, IndexError):
         return None
     return None
 
 
+def _stat_fields(proc: Path, pid: int) -> list[str]:
+    """/proc/<pid>/stat after "pid (comm) ", so field n of proc(5) is index n - 3."""
+    stat = (proc / str(pid) / "stat").read_text()
+    return stat[stat.rindex(")") + 2 :].split()
+
+
+def wall_time(proc: Path, ticks: int) -> float:
+    """A clock-ticks-since-boot time as a Unix time; good to about a second (``btime`` moves), so for names only."""
+    try:
+        boot = next(float(line.split()[1]) for line in (proc / "stat").read_text().splitlines()
+                    if line.startswith("btime"))
+    except (OSError, ValueError, StopIteration):
+        return time.time()
+    return boot + ticks / os.sysconf("SC_CLK_TCK")
+
+
+def boot_id(proc: Path = Path("/proc")) -> str:
+    try:
+        return (proc / "sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return "no-boot-id"
+
+
 @functools.cache
-def pipeline_key() -> str:
-    """The name of the pipeline run this process belongs to (see the module's docstring)."""
+def pipeline_origin(proc: Path = Path("/proc")) -> tuple[str, str]:
+    """(exact identity, readable key) of the pipeline run this process belongs to."""
     if os.environ.get(PIPELINE_RUN_ENV):
-        return os.environ[PIPELINE_RUN_ENV]
-    found = dvc_ancestor()
-    pid, started = found if found else (os.getpid(), time.time())
-    return time.strftime("%Y%m%d-%H%M%S", time.gmtime(started)) + f"-{pid}"
+        return os.environ[PIPELINE_RUN_ENV], os.environ[PIPELINE_RUN_ENV]
+    found = dvc_ancestor(proc)
+    if found:
+        pid, ticks = found
+    else:
+        pid = os.getpid()
+        try:
+            ticks = int(_stat_fields(proc, pid)[19])
+        except (OSError, ValueError, IndexError):
+            ticks = time.monotonic_ns()
+    key = time.strftime("%Y%m%d-%H%M%S", time.gmtime(wall_time(proc, ticks))) + f"-{pid}"
+    return f"{boot_id(proc)}:{pid}:{ticks}", key
 
 
-def pipeline_tags() -> dict[str, str]:
-    return {PIPELINE_TAG: pipeline_key()}
-
-
-def _pipeline_parent(client, experiment_id: str, cfg: Config, commit: str) -> str:
-    """The id of this pipeline run's parent run, created (finished at once) by its first stage."""
-    key = pipeline_key()
-    found = client.search_runs([experiment_id], f"tags.`{PIPELINE_TAG}` = '{key}' and tags.`{KIND_TAG}` = 'pipeline'",
+def _pipeline_parent(client, experiment_id: str, cfg: Config, commit: str,
+                     proc: Path = Path("/proc")) -> tuple[str, str]:
+    """(run id, key) of this pipeline run's parent run, created (finished at once) by its first stage."""
+    origin, key = pipeline_origin(proc)
+    found = client.search_runs([experiment_id], f"tags.`{ORIGIN_TAG}` = '{origin}' and tags.`{KIND_TAG}` = 'pipeline'",
                                max_results=1)
     if found:
-        return found[0].info.run_id
+        return found[0].info.run_id, found[0].data.tags[PIPELINE_TAG]
     run = client.create_run(experiment_id, run_name=f"pipeline · {key}", tags={
-        PIPELINE_TAG: key, KIND_TAG: "pipeline", "git_commit": commit, "experiment_name": cfg.experiment_name,
+        PIPELINE_TAG: key, ORIGIN_TAG: origin, KIND_TAG: "pipeline", "git_commit": commit,
+        "experiment_name": cfg.experiment_name,
         "mlflow.note.content": f"The stages of one pipeline run ({cfg.experiment_name}, commit {commit[:12]}): "
                                "its child runs."})
     client.set_terminated(run.info.run_id)
-    return run.info.run_id
+    return run.info.run_id, key
 
 
 @contextlib.contextmanager
@@ -107,13 +143,13 @@ def stage_run(stage: str, cfg: Config, extra_tags: dict[str, str] | None = None)
     if experiment.tags.get(EXPERIMENT_KIND[0]) != EXPERIMENT_KIND[1]:
         client.set_experiment_tag(experiment.experiment_id, *EXPERIMENT_KIND)
     commit = git_commit()
+    parent, key = _pipeline_parent(client, experiment.experiment_id, cfg, commit)
     tags = {"stage": stage, "git_commit": commit, "experiment_name": cfg.experiment_name, KIND_TAG: "stage",
-            **pipeline_tags()}
+            PIPELINE_TAG: key}
     if Path(cfg.paths.metrics).is_relative_to(cfg.paths.seeds):  # a seed-study run (edgedrive.seeds.seed_config)
         tags["seed_study"] = str(cfg.ppo.seed)
     tags.update(extra_tags or {})
-    parent = _pipeline_parent(client, experiment.experiment_id, cfg, commit)
-    with mlflow.start_run(run_name=f"{stage} · {pipeline_key()}", tags=tags, parent_run_id=parent) as run:
+    with mlflow.start_run(run_name=f"{stage} · {key}", tags=tags, parent_run_id=parent) as run:
         params = {k: str(v) for k, v in flatten(cfg).items()}
         items = list(params.items())
         for i in range(0, len(items), 100):  # MLflow caps a batch at 100 params
