@@ -35,8 +35,10 @@ def _proc(root: Path, btime: int) -> Path:
 def _no_env(monkeypatch):
     monkeypatch.delenv(tracking.PIPELINE_RUN_ENV, raising=False)
     tracking.pipeline_origin.cache_clear()
+    tracking._joined.clear()
     yield
     tracking.pipeline_origin.cache_clear()
+    tracking._joined.clear()
 
 
 def test_dvc_ancestor_is_the_dvc_process_and_its_start_in_ticks(tmp_path):
@@ -77,3 +79,15 @@ def test_two_stages_across_a_btime_step_share_one_parent_run_and_key(tmp_path):
 def test_the_environment_names_the_run(tmp_path, monkeypatch):
     monkeypatch.setenv(tracking.PIPELINE_RUN_ENV, "nightly-7")
     assert tracking.pipeline_origin(_proc(tmp_path, 1)) == ("nightly-7", "nightly-7")
+
+
+def test_runs_nested_in_a_stage_carry_the_key_of_the_parent_it_joined(tmp_path):
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.create_experiment("t", artifact_location=(tmp_path / "art").as_uri())
+    cfg = types.SimpleNamespace(experiment_name="t")
+    _, key = tracking._pipeline_parent(client, exp, cfg, "c" * 40, _proc(tmp_path / "p", 1_700_000_000))
+    tracking.pipeline_origin.cache_clear()
+    later = _proc(tmp_path / "p", 1_700_000_001)
+    assert tracking.pipeline_tags(later) == {tracking.PIPELINE_TAG: key}  # joined, not its own reading

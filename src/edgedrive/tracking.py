@@ -115,6 +115,16 @@ def pipeline_origin(proc: Path = Path("/proc")) -> tuple[str, str]:
     return f"{boot_id(proc)}:{pid}:{ticks}", key
 
 
+_joined: dict[str, str] = {}
+"""origin → key of the pipeline runs this process has joined (the key comes from the parent run)."""
+
+
+def pipeline_tags(proc: Path = Path("/proc")) -> dict[str, str]:
+    """The tag naming this process's pipeline run, as its stage run carries it (for runs nested under it)."""
+    origin, key = pipeline_origin(proc)
+    return {PIPELINE_TAG: _joined.get(origin, key)}
+
+
 def _pipeline_parent(client, experiment_id: str, cfg: Config, commit: str,
                      proc: Path = Path("/proc")) -> tuple[str, str]:
     """(run id, key) of this pipeline run's parent run, created (finished at once) by its first stage."""
@@ -122,13 +132,15 @@ def _pipeline_parent(client, experiment_id: str, cfg: Config, commit: str,
     found = client.search_runs([experiment_id], f"tags.`{ORIGIN_TAG}` = '{origin}' and tags.`{KIND_TAG}` = 'pipeline'",
                                max_results=1)
     if found:
-        return found[0].info.run_id, found[0].data.tags[PIPELINE_TAG]
+        _joined[origin] = found[0].data.tags[PIPELINE_TAG]
+        return found[0].info.run_id, _joined[origin]
     run = client.create_run(experiment_id, run_name=f"pipeline · {key}", tags={
         PIPELINE_TAG: key, ORIGIN_TAG: origin, KIND_TAG: "pipeline", "git_commit": commit,
         "experiment_name": cfg.experiment_name,
         "mlflow.note.content": f"The stages of one pipeline run ({cfg.experiment_name}, commit {commit[:12]}): "
                                "its child runs."})
     client.set_terminated(run.info.run_id)
+    _joined[origin] = key
     return run.info.run_id, key
 
 
