@@ -62,3 +62,11 @@ def smoke_repo(tmp_path_factory) -> Path:
     proc = _dvc("repro", cwd=repo)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return repo
+
+
+def pytest_configure(config):
+    """Print the 40 slowest tests on every run, CI's included (unless asked otherwise with --durations), so
+    the test budget is watched where it is spent. Here, not in pyproject.toml: that file is part of the
+    pipeline image's dependency layer, and a change to it reinstalls every dependency in that image."""
+    if config.option.durations is None:
+        config.option.durations = 40
