@@ -246,6 +246,27 @@ stages:
       - ${paths.metrics}/gate.json:
           cache: false
 
+  report:
+    cmd: python pipeline/report.py
+    deps:
+      - pipeline/report.py
+      - src/edgedrive/results.py
+      - src/edgedrive/pi4_estimate.py
+      - ${paths.metrics}/train_vae.json
+      - ${paths.metrics}/train_ppo.json
+      - ${paths.metrics}/collect.json
+      - ${paths.metrics}/quantize.json
+      - ${paths.metrics}/generate_dataset.json
+      - ${paths.metrics}/edge_eval.json
+      - ${paths.metrics}/edge_count.json
+      - ${paths.metrics}/pil.json
+      - ${paths.metrics}/gate.json
+      - ${paths.reports}/gate.md
+      - ${paths.reports}/pil_realtime.md
+    outs:
+      - ${paths.reports}/results.md:
+          cache: false
+
 plots:
   - VAE loss per epoch:
       x: epoch

@@ -21,7 +21,7 @@ from edgedrive.compose import compose_params
 
 pytestmark = pytest.mark.slow
 STAGES = {
-    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "edge_count", "pil", "pil_realtime", "gate",
+    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "edge_count", "pil", "pil_realtime", "gate", "report",
 }
 SEED_STAGES = {"train_seed", "seeds_table"}  # seeds/dvc.yaml (test_seeds.py) may have run in the same repo
 
@@ -53,6 +53,7 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "reports/pil_realtime.md",
         "metrics/gate.json",
         "reports/gate.md",
+        "reports/results.md",
         "dvc.lock",
     ):
         assert (smoke_repo / rel).is_file(), rel

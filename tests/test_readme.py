@@ -44,3 +44,34 @@ stages:
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == []
     assert seeds(tmp_path).endswith("| 0 | 5/5 |")
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "other") == ["seeds/dvc.lock has no stage other"]
+
+
+def _copy_results(tmp_path):
+    import shutil
+
+    for rel in ("metrics", "reports"):
+        shutil.copytree(ROOT / rel, tmp_path / rel)
+    (tmp_path / "seeds").mkdir()
+    for rel in ("dvc.lock", "README.md", "seeds/dvc.lock"):
+        shutil.copy(ROOT / rel, tmp_path / rel)
+    return tmp_path
+
+
+def test_the_readme_quotes_the_reports_summary_and_check_catches_either_edited(tmp_path, capsys):
+    from edgedrive.results import REPORT, quoted_summary, readme_block
+
+    root = _copy_results(tmp_path)
+    summary = quoted_summary((root / REPORT).read_text())
+    assert summary.startswith("| | thesis | ours | from |") and summary in readme_block((root / "README.md").read_text())
+    report = (root / REPORT).read_text()
+    (root / REPORT).write_text(report.replace("| gates |", "| gates (edited) |"))
+    assert main(["--root", str(root), "--check"]) == 1
+    assert REPORT in capsys.readouterr().err
+    (root / REPORT).write_text(report)
+    readme = (root / "README.md").read_text()
+    (root / "README.md").write_text(readme.replace(summary, summary.replace("| gates |", "| gates (edited) |")))
+    assert main(["--root", str(root), "--check"]) == 1
+    assert "README.md" in capsys.readouterr().err
+    assert main(["--root", str(root), "--write"]) == 0 and main(["--root", str(root), "--check"]) == 0
+    (root / REPORT).unlink()
+    assert main(["--root", str(root), "--check"]) == 1  # a missing report is stale, not a pass

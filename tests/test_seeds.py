@@ -118,13 +118,15 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
     assert out.returncode == 0, out.stderr
     metrics = json.loads(out.stdout.strip().splitlines()[-1])
     assert metrics["seeds/distance_m_mean"] == pytest.approx(table["across_seeds"]["distance_m"]["mean"])
-    # the README's results render from this repository's files alone
-    from edgedrive.results import render
+    # the results report and the README's block render from this repository's files alone
+    from edgedrive.results import REPORT, render, report
 
+    full = report(smoke_repo)
+    assert (smoke_repo / REPORT).read_text() == full  # the report stage wrote it
+    for title in ("Table 5.3", "Table 5.4", "Table 5.5", "Table 5.6", "Table 5.7", "INT8 mixed precision", "Gates"):
+        assert title in full, title
     block = render(smoke_repo)
-    for title in ("Table 5.3", "Table 5.4", "Table 5.5", "Table 5.6", "Table 5.7", "INT8 mixed precision", "Gates", "seed 1"):
-        assert title in block, title
-    assert f"{table['seeds'][str(seed)]['int8_rmse']:.5f}" in block
+    assert "seed 1" in block and f"{table['seeds'][str(seed)]['int8_rmse']:.5f}" in block
     # nothing left to do, and the main pipeline is untouched
     again = _dvc("status", cwd=smoke_repo)
     assert again.returncode == 0 and "up to date" in again.stdout, again.stdout

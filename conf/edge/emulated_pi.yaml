@@ -11,7 +11,7 @@ reply_timeout_s: 30.0
 threads: 1
 latency_repeats: 3
 # The timed repeats cover this many evenly spaced frames (RMSE always covers the whole dataset):
-# emulated fp32 costs hundreds of ms a frame.
+# emulated fp32 runs in software float, so timing every frame would be slow.
 latency_frames: 100
 # runtime=container: the engine, and the image (empty: build docker/edge.Dockerfile from this checkout,
 # tagged by a hash of what goes into it, and reuse it while that is unchanged).

@@ -4,11 +4,12 @@
 # are recorded beside the verdicts in gate.json, not gated. The *_champion gates compare the
 # candidate with the version holding alias `champion` in the MLflow registry; without one, only the
 # absolute thresholds apply.
-int8_rmse_max: 0.005                        # our goal (thesis INT8: 0.00860)
-rmse_vs_champion_max_increase: 0.001        # a fifth of the gate: the same bundle re-evaluated gives the same RMSE
-insns_vs_champion_margin: 0.03              # counts repeat within 0.2 %; a 3 % heavier model is a regression
-policy_period_ms: 200.0                     # 5 Hz policy
-realtime_margin: 0.5                        # pessimistic Pi 4 compute + measured communication <= 100 ms
-distance_ratio_min: 0.98                    # our goal: PIL keeps >= 98 % of the host's distance
-distance_ratio_vs_champion_max_drop: 0.01   # PIL episodes are seeded: the same policy drives the same route
-runs: 3
+# Why each threshold has its margin: docs/gates-history.md.
+int8_rmse_max: 0.005                        # max INT8 action-mean RMSE against the fp32 host means (unitless)
+rmse_vs_champion_max_increase: 0.001        # max INT8 RMSE above the champion's (absolute, same unit)
+insns_vs_champion_margin: 0.03              # max INT8 guest instructions per frame above the champion's (fraction: 0.03 = 3 %)
+policy_period_ms: 200.0                     # policy period, ms (the env's policy_frequency: 5 Hz)
+realtime_margin: 0.5                        # pessimistic estimated Pi 4 step must be <= policy_period_ms x (1 - this)
+distance_ratio_min: 0.98                    # min PIL distance / host distance (fraction)
+distance_ratio_vs_champion_max_drop: 0.01   # max drop of the PIL distance ratio below the champion's (absolute)
+runs: 3                                     # min runs (PIL episodes) behind the median the Pi 4 step gate reads

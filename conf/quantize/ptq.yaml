@@ -16,15 +16,16 @@ float_output_layer: [actor]
 # Empirical bias correction of that layer on the calibration frames (quantize.correct_output_bias): the
 # mean error the INT8 layers before it leave on throttle and steer is taken out.
 bias_correction: true
-# 0.8 x gates.int8_rmse_max (0.005): the search frames are not the evaluation dataset, and the
-# evaluation's RMSE has its own spread (per episode up to ±4 % of the mean on the default runs).
+# The search's target: action-mean RMSE against fp32 on the search frames (unitless). 0.8 x
+# gates.int8_rmse_max: the search frames are not the evaluation dataset, and the evaluation's RMSE has
+# its own spread from episode to episode.
 rmse_budget: 0.004
-# A guard on size, not on quality: the actor's four inner layers and two of the encoder's. The actor is
-# 1.6 % of the bundle's multiply-adds (0.23 M of 14.1 M), so keeping all of it float costs little; the
-# default policy trained on this machine needed five float layers (docs/quantization-history.md).
+# The most layers the search may keep float besides float_output_layer; past it the stage fails and
+# writes no bundle. A guard on the bundle's size and float work, not on quality (each layer's
+# multiply-adds: reports/quantize.md; why this value: docs/quantization-history.md).
 max_float_layers: 6
-# The fp32 bundle drives 4 more episodes (about 5,000 frames on the default config); the search
-# measures every candidate on 1,024 of their frames.
+# Episodes the fp32 bundle drives for the search, and how many of their frames every candidate bundle
+# is measured on.
 search_episodes: 4
 search_frames: 1024
 # calibration episodes on seeds 4000000-4000001, search episodes on 4000002-4000005

@@ -1,8 +1,10 @@
-"""The README's results, rendered from the files the pipeline wrote (``metrics/``, ``reports/``), so that
-no figure in the README is typed by hand.
+"""The results, rendered from the files the pipeline wrote (``metrics/``, ``reports/``), so that no figure
+in the README or the results report is typed by hand.
 
-``python -m edgedrive.results`` prints the block; ``--write`` puts it into README.md between the
-markers; ``--check`` exits 1 when the README's block is not what the committed files render (a test runs
+``python -m edgedrive.results --report`` (the ``report`` stage) writes ``reports/results.md``: the
+thesis-vs-ours summary and every table behind it. ``--write`` puts the README's block between its markers:
+the summary, quoted from ``reports/results.md``, the reproducible outputs' hashes (``dvc.lock``) and the
+seed study's status. ``--check`` exits 1 when either is not what the committed files render (a test runs
 it). The thesis's own figures (its Tables 5.3 to 5.7) are the constants below.
 """
 
@@ -18,6 +20,9 @@ import yaml
 
 BEGIN = "<!-- results: rendered by `python -m edgedrive.results --write` from metrics/ and reports/; do not edit -->"
 END = "<!-- /results -->"
+SUMMARY_BEGIN = "<!-- summary -->"
+SUMMARY_END = "<!-- /summary -->"
+REPORT = "reports/results.md"
 
 THESIS = {
     "size": {"encoder": ("52.6 MB", "26.8 MB", "13.45 MB"), "actor": ("988 KB", "456 KB", "233 KB")},
@@ -241,12 +246,72 @@ def seeds(root: Path) -> str:
     return "\n".join([head, "", _text(root, "reports/seeds.md")])
 
 
-SECTIONS = (training, outputs, sizes, int8_search, host_table, pil_table, rmse, inference, realtime, gate, seeds)
+def summary(root: Path) -> str:
+    """One table: the thesis's headline figures beside ours, each row naming the file it comes from."""
+    from edgedrive.pi4_estimate import loop_band
+
+    q, e, c = (_json(root, f"metrics/{n}.json") for n in ("quantize", "edge_eval", "edge_count"))
+    g, p, gate_ = (_json(root, f"metrics/{n}.json") for n in ("generate_dataset", "pil", "gate"))
+    size, n_host, n_pil = q["size_bytes"], len(g["episodes"]), len(p["episodes"])
+    edge = "emulated" if p["emulated"] else p["runtime"]
+    pil_precision = p["precision"]
+    step = loop_band(c["precisions"][pil_precision]["pi4_ms"], p["latency"]["comm_ms_median"])
+    completed = sum(int(x["completed"]) for x in p["episodes"])
+    rows = [
+        ("encoder size, fp32 → INT8", f"{THESIS['size']['encoder'][0]} → {THESIS['size']['encoder'][2]}",
+         f"{_mb(size['fp32']['encoder'])} → {_mb(size['int8']['encoder'])}", "metrics/quantize.json"),
+        *((f"{x.upper()} action RMSE vs fp32", THESIS["rmse"][x], f"{e['precisions'][x]['rmse_mean']:.5f} ({e['label']} edge)",
+           "metrics/edge_eval.json") for x in ("fp16", "int8")),
+        *((f"{x.upper()} inference per frame", THESIS["inference"][x], f"{_band(c['precisions'][x]['pi4_ms'])} estimated Pi 4",
+           "metrics/edge_count.json") for x in ("fp16", "int8")),
+        (f"fp32 agent on the host, {n_host} episodes", THESIS["host"]["distance"],
+         f"{g['mean']['distance_m']:.1f} m avg, {g['completed']} of {n_host} reached the end", "metrics/generate_dataset.json"),
+        (f"{pil_precision.upper()} agent in the PIL loop, {n_pil} episodes", THESIS["pil"]["distance"],
+         f"{p['mean']['distance_m']:.1f} m ({100 * p['distance_ratio']:.1f} % of host), {completed} of {n_pil} reached the end",
+         "metrics/pil.json"),
+        ("PIL loop latency per step", THESIS["pil"]["loop"],
+         f"{_band(step)} estimated Pi 4 (compute + measured communication)", "metrics/pil.json, metrics/edge_count.json"),
+        ("gates", "–", "every gate passes" if gate_["passed"] else "a gate FAILS", "metrics/gate.json"),
+    ]
+    lines = ["| | thesis | ours | from |", "|---|---|---|---|"]
+    lines += [f"| {what} | {thesis} | {ours} | `{src}` |" for what, thesis, ours, src in rows]
+    return "\n".join(lines)
+
+
+LABELS = ("Host = x86_64 onnxruntime, 1 thread. **Emulated** = qemu-user arm64 Cortex-A72 on an x86 host: not a "
+          "Raspberry Pi, and fp32 runs through software float there, so emulated fp32 looks far slower against INT8 "
+          "than it is on a Pi; no gate reads it. **Estimated Pi 4** = guest instructions counted under qemu × the CPI "
+          "band of `docs/pi4-cost-model.md`: an estimate, not a Pi measurement.")
+
+REPORT_SECTIONS = (training, sizes, int8_search, host_table, pil_table, rmse, inference, realtime, gate)
+
+
+def report(root: Path) -> str:
+    """``reports/results.md``: the summary, then every table behind it, from ``metrics/`` and ``reports/``."""
+    return "\n\n".join([
+        "# Results of the default pipeline",
+        f"Rendered by the `report` stage (`python -m edgedrive.results --report`) from `metrics/` and `reports/`; "
+        f"do not edit. {LABELS}",
+        "## Against the thesis", SUMMARY_BEGIN, summary(root), SUMMARY_END,
+        "## Every table", *(section(root) for section in REPORT_SECTIONS),
+    ]) + "\n"
+
+
+def quoted_summary(report_text: str) -> str:
+    """The summary table a results report holds; ValueError when its markers are missing."""
+    start, end = report_text.find(SUMMARY_BEGIN), report_text.find(SUMMARY_END)
+    if start < 0 or end < start:
+        raise ValueError(f"{REPORT} has no summary markers: run python -m edgedrive.results --report")
+    return report_text[start + len(SUMMARY_BEGIN) : end].strip()
 
 
 def render(root: Path) -> str:
-    """The results block (markers included) from the files under ``root``."""
-    return "\n\n".join([BEGIN, *(section(root) for section in SECTIONS), END])
+    """The README's block (markers included): the summary quoted from ``reports/results.md``, the
+    reproducible outputs' hashes and the seed study's status."""
+    quote = quoted_summary(_text(root, REPORT))
+    head = (f"**Against the thesis** (quoted from [`{REPORT}`]({REPORT}), where every table behind it is; "
+            f"{LABELS})")
+    return "\n\n".join([BEGIN, head, quote, outputs(root), seeds(root), END])
 
 
 def readme_block(readme: str) -> str:
@@ -257,25 +322,49 @@ def readme_block(readme: str) -> str:
     return readme[start : end + len(END)]
 
 
+def report_stage(cfg) -> None:
+    """DVC stage ``report``: ``reports/results.md`` from the stages' metrics, logged to its MLflow run."""
+    from edgedrive import atomic, tracking
+    from edgedrive.stage import StageError
+
+    path = Path(cfg.paths.reports) / "results.md"
+    if path != Path(REPORT):
+        raise StageError(f"the results report reads the default layout (metrics/, reports/); paths.reports is {cfg.paths.reports}")
+    with tracking.stage_run("report", cfg):
+        import mlflow
+
+        atomic.write_text(path, report(Path(".")))
+        mlflow.log_artifact(str(path))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=Path("."))
     action = parser.add_mutually_exclusive_group()
+    action.add_argument("--report", action="store_true", help=f"write {REPORT} (the report stage)")
     action.add_argument("--write", action="store_true", help="replace the README's results block")
-    action.add_argument("--check", action="store_true", help="exit 1 if the README's block is stale")
+    action.add_argument("--check", action="store_true", help=f"exit 1 if {REPORT} or the README's block is stale")
     args = parser.parse_args(argv)
-    block = render(args.root)
-    readme_path = args.root / "README.md"
+    root = args.root
+    if args.report:
+        from edgedrive import atomic
+
+        atomic.write_text(root / REPORT, report(root))
+        return 0
+    readme_path = root / "README.md"
     if args.write:
         text = readme_path.read_text()
-        readme_path.write_text(text.replace(readme_block(text), block))
+        readme_path.write_text(text.replace(readme_block(text), render(root)))
     elif args.check:
-        if readme_block(readme_path.read_text()) != block:
-            print("README.md's results are not what metrics/ and reports/ render: run python -m edgedrive.results --write",
+        if not (root / REPORT).is_file() or (root / REPORT).read_text() != report(root):
+            print(f"{REPORT} is not what metrics/ and reports/ render: run dvc repro (the report stage)", file=sys.stderr)
+            return 1
+        if readme_block(readme_path.read_text()) != render(root):
+            print(f"README.md's results are not what {REPORT} and dvc.lock render: run python -m edgedrive.results --write",
                   file=sys.stderr)
             return 1
     else:
-        print(block)
+        print(report(root))
     return 0
 
 
