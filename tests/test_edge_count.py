@@ -86,7 +86,9 @@ def test_more_work_fails_the_champion_gate_and_the_same_bundle_passes_it(counter
     lean = champion_counts["precisions"]["int8"]
     champion = Champion("1", lean["insns_per_frame"], rmse_vs_fp32=0.003, distance_ratio=1.0)  # as the registry reads it
 
-    heavier = _figures(counter, bundles["thesis"], inputs)
+    # one guest process for the heavy bundle (about 3.6x the lean one's work): its ratio and verdict read
+    # the median count, not the spread across processes, which the two lean counts cover
+    heavier = _figures(counter, bundles["thesis"], inputs, processes=1)
     ratio = heavier["precisions"]["int8"]["insns_per_frame"] / lean["insns_per_frame"]
     assert ratio > 2.5, ratio  # the thesis widths: about 3.6x the multiply-adds
     results = {v.gate: v for v in verdicts(CFG.gates, _same_drive(heavier), champion)}
