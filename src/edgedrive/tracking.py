@@ -103,16 +103,15 @@ def pipeline_origin(proc: Path = Path("/proc")) -> tuple[str, str]:
     if os.environ.get(PIPELINE_RUN_ENV):
         return os.environ[PIPELINE_RUN_ENV], os.environ[PIPELINE_RUN_ENV]
     found = dvc_ancestor(proc)
-    if found:
+    if found:  # shared by every stage of one dvc repro: exact
         pid, ticks = found
-    else:
+        started, start_id = wall_time(proc, ticks), ticks
+    else:  # this process alone: its own clock names it
         pid = os.getpid()
-        try:
-            ticks = int(_stat_fields(proc, pid)[19])
-        except (OSError, ValueError, IndexError):
-            ticks = time.monotonic_ns()
-    key = time.strftime("%Y%m%d-%H%M%S", time.gmtime(wall_time(proc, ticks))) + f"-{pid}"
-    return f"{boot_id(proc)}:{pid}:{ticks}", key
+        started = time.time()
+        start_id = started
+    key = time.strftime("%Y%m%d-%H%M%S", time.gmtime(started)) + f"-{pid}"
+    return f"{boot_id(proc)}:{pid}:{start_id}", key
 
 
 _joined: dict[str, str] = {}
