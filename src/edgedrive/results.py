@@ -180,16 +180,22 @@ def host_table(root: Path) -> str:
     return "\n".join(lines)
 
 
-def pil_table(root: Path) -> str:
+def _pil_loop(root: Path) -> tuple[dict, dict, dict[str, float], int]:
+    """The PIL metrics, the driven precision's counts, its estimated Pi 4 step band (compute + measured
+    communication) and the episodes that reached the end."""
     from edgedrive.pi4_estimate import loop_band
 
     p = _json(root, "metrics/pil.json")
     c = _json(root, "metrics/edge_count.json")["precisions"][p["precision"]]
+    step = loop_band(c["pi4_ms"], p["latency"]["comm_ms_median"])
+    return p, c, step, sum(int(e["completed"]) for e in p["episodes"])
+
+
+def pil_table(root: Path) -> str:
+    p, c, step, completed = _pil_loop(root)
     m, lat = p["mean"], p["latency"]
     n = len(p["episodes"])
     label = "emulated" if p["emulated"] else p["runtime"]
-    completed = sum(int(e["completed"]) for e in p["episodes"])
-    step = loop_band(c["pi4_ms"], lat["comm_ms_median"])
     lines = [
         f"**Table 5.7: {p['precision'].upper()} agent in the PIL loop, {p['mode']}, {n} episodes** (`metrics/pil.json`, "
         f"`metrics/edge_count.json`; edge = {label})",
@@ -248,15 +254,11 @@ def seeds(root: Path) -> str:
 
 def summary(root: Path) -> str:
     """One table: the thesis's headline figures beside ours, each row naming the file it comes from."""
-    from edgedrive.pi4_estimate import loop_band
-
     q, e, c = (_json(root, f"metrics/{n}.json") for n in ("quantize", "edge_eval", "edge_count"))
-    g, p, gate_ = (_json(root, f"metrics/{n}.json") for n in ("generate_dataset", "pil", "gate"))
+    g, gate_ = (_json(root, f"metrics/{n}.json") for n in ("generate_dataset", "gate"))
+    p, _, step, completed = _pil_loop(root)
     size, n_host, n_pil = q["size_bytes"], len(g["episodes"]), len(p["episodes"])
-    edge = "emulated" if p["emulated"] else p["runtime"]
     pil_precision = p["precision"]
-    step = loop_band(c["precisions"][pil_precision]["pi4_ms"], p["latency"]["comm_ms_median"])
-    completed = sum(int(x["completed"]) for x in p["episodes"])
     rows = [
         ("encoder size, fp32 → INT8", f"{THESIS['size']['encoder'][0]} → {THESIS['size']['encoder'][2]}",
          f"{_mb(size['fp32']['encoder'])} → {_mb(size['int8']['encoder'])}", "metrics/quantize.json"),
@@ -322,19 +324,26 @@ def readme_block(readme: str) -> str:
     return readme[start : end + len(END)]
 
 
+def write_report(root: Path) -> Path:
+    """Render ``reports/results.md`` under ``root`` and write it atomically; its path."""
+    from edgedrive import atomic
+
+    path = root / REPORT
+    atomic.write_text(path, report(root))
+    return path
+
+
 def report_stage(cfg) -> None:
     """DVC stage ``report``: ``reports/results.md`` from the stages' metrics, logged to its MLflow run."""
-    from edgedrive import atomic, tracking
+    from edgedrive import tracking
     from edgedrive.stage import StageError
 
-    path = Path(cfg.paths.reports) / "results.md"
-    if path != Path(REPORT):
+    if Path(cfg.paths.reports) / "results.md" != Path(REPORT):
         raise StageError(f"the results report reads the default layout (metrics/, reports/); paths.reports is {cfg.paths.reports}")
     with tracking.stage_run("report", cfg):
         import mlflow
 
-        atomic.write_text(path, report(Path(".")))
-        mlflow.log_artifact(str(path))
+        mlflow.log_artifact(str(write_report(Path("."))))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -347,9 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     root = args.root
     if args.report:
-        from edgedrive import atomic
-
-        atomic.write_text(root / REPORT, report(root))
+        write_report(root)
         return 0
     readme_path = root / "README.md"
     if args.write:
