@@ -5,8 +5,8 @@ stages:
     cmd: python pipeline/collect.py
     deps:
       - pipeline/collect.py
-      - src/edgedrive/collect.py
-      - src/edgedrive/shards.py
+      - src/edgedrive/train/collect.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/sim
     params:
       - env
@@ -21,8 +21,8 @@ stages:
     cmd: python pipeline/train_vae.py
     deps:
       - pipeline/train_vae.py
-      - src/edgedrive/vae.py
-      - src/edgedrive/class_weights.py
+      - src/edgedrive/train/vae.py
+      - src/edgedrive/train/class_weights.py
       - src/edgedrive/sim/palette.py
       - ${paths.frames}
     params:
@@ -42,10 +42,10 @@ stages:
     cmd: python pipeline/train_ppo.py
     deps:
       - pipeline/train_ppo.py
-      - src/edgedrive/ppo.py
-      - src/edgedrive/agent.py
-      - src/edgedrive/rl_math.py
-      - src/edgedrive/state_env.py
+      - src/edgedrive/train/ppo.py
+      - src/edgedrive/train/agent.py
+      - src/edgedrive/train/rl_math.py
+      - src/edgedrive/train/state_env.py
       - src/edgedrive/sim
       - ${paths.vae}
     params:
@@ -69,11 +69,11 @@ stages:
     cmd: python pipeline/export.py
     deps:
       - pipeline/export.py
-      - src/edgedrive/export.py
-      - src/edgedrive/bundle.py
-      - src/edgedrive/agent.py
-      - src/edgedrive/vae.py
-      - src/edgedrive/ppo.py
+      - src/edgedrive/deploy/export.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/train/agent.py
+      - src/edgedrive/train/vae.py
+      - src/edgedrive/train/ppo.py
       - ${paths.vae}
       - ${paths.policy}
       - ${paths.frames}
@@ -89,8 +89,8 @@ stages:
     cmd: python pipeline/generate_dataset.py
     deps:
       - pipeline/generate_dataset.py
-      - src/edgedrive/dataset.py
-      - src/edgedrive/episodes.py
+      - src/edgedrive/deploy/dataset.py
+      - src/edgedrive/sim/episodes.py
       - src/edgedrive/edge/models.py
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -107,14 +107,14 @@ stages:
     cmd: python pipeline/quantize.py
     deps:
       - pipeline/quantize.py
-      - src/edgedrive/quantize.py
-      - src/edgedrive/mixed_precision.py
-      - src/edgedrive/dataset.py
-      - src/edgedrive/episodes.py
+      - src/edgedrive/deploy/quantize.py
+      - src/edgedrive/deploy/mixed_precision.py
+      - src/edgedrive/deploy/dataset.py
+      - src/edgedrive/sim/episodes.py
       - src/edgedrive/edge/models.py
-      - src/edgedrive/export.py
-      - src/edgedrive/bundle.py
-      - src/edgedrive/stats.py
+      - src/edgedrive/deploy/export.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/core/stats.py
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
       - ${paths.frames}
@@ -135,8 +135,8 @@ stages:
     cmd: python pipeline/edge_eval.py
     deps:
       - pipeline/edge_eval.py
-      - src/edgedrive/edge_eval.py
-      - src/edgedrive/emulator.py
+      - src/edgedrive/evaluate/edge_eval.py
+      - src/edgedrive/pi/emulator.py
       - src/edgedrive/edge
       - docker/edge-requirements.txt
       - ${paths.onnx}/fp32
@@ -153,12 +153,12 @@ stages:
     cmd: python pipeline/edge_count.py
     deps:
       - pipeline/edge_count.py
-      - src/edgedrive/edge_count.py
-      - src/edgedrive/insn_count.py
-      - src/edgedrive/insn_guest.py
-      - src/edgedrive/insn_plugin.c
-      - src/edgedrive/pi4_estimate.py
-      - src/edgedrive/emulator.py
+      - src/edgedrive/evaluate/edge_count.py
+      - src/edgedrive/pi/insn_count.py
+      - src/edgedrive/pi/insn_guest.py
+      - src/edgedrive/pi/insn_plugin.c
+      - src/edgedrive/pi/pi4_estimate.py
+      - src/edgedrive/pi/emulator.py
       - src/edgedrive/edge
       - docker/edge-requirements.txt
       - ${paths.onnx}/fp32
@@ -177,9 +177,9 @@ stages:
     cmd: python pipeline/pil.py
     deps:
       - pipeline/pil.py
-      - src/edgedrive/pil.py
-      - src/edgedrive/episodes.py
-      - src/edgedrive/emulator.py
+      - src/edgedrive/evaluate/pil.py
+      - src/edgedrive/sim/episodes.py
+      - src/edgedrive/pi/emulator.py
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -199,9 +199,9 @@ stages:
     cmd: python pipeline/pil_realtime.py
     deps:
       - pipeline/pil_realtime.py
-      - src/edgedrive/pil_realtime.py
-      - src/edgedrive/pil.py
-      - src/edgedrive/emulator.py
+      - src/edgedrive/evaluate/pil_realtime.py
+      - src/edgedrive/evaluate/pil.py
+      - src/edgedrive/pi/emulator.py
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -225,10 +225,10 @@ stages:
     cmd: python pipeline/gate.py
     deps:
       - pipeline/gate.py
-      - src/edgedrive/gates.py
-      - src/edgedrive/figures.py
-      - src/edgedrive/registry.py
-      - src/edgedrive/policy_pyfunc.py
+      - src/edgedrive/evaluate/gates.py
+      - src/edgedrive/evaluate/figures.py
+      - src/edgedrive/evaluate/registry.py
+      - src/edgedrive/evaluate/policy_pyfunc.py
       - src/edgedrive/edge/models.py
       - ${paths.metrics}/edge_eval.json
       - ${paths.metrics}/edge_count.json
@@ -250,8 +250,8 @@ stages:
     cmd: python pipeline/report.py
     deps:
       - pipeline/report.py
-      - src/edgedrive/results.py
-      - src/edgedrive/pi4_estimate.py
+      - src/edgedrive/evaluate/results.py
+      - src/edgedrive/pi/pi4_estimate.py
       - ${paths.metrics}/train_vae.json
       - ${paths.metrics}/train_ppo.json
       - ${paths.metrics}/collect.json

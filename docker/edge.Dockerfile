@@ -1,7 +1,7 @@
 # The edge node (a Raspberry Pi 4 running the edge server) as a linux/arm64 image: only numpy,
 # onnxruntime and the `edge` package of our code, a non-root user, the models mounted read-only at
 # /models, the PIL link's key at /keys/pil.key, port 7000, a HEALTHCHECK. The emulated Pi's root
-# filesystem (src/edgedrive/emulator.py) installs the same docker/edge-requirements.txt, so the two
+# filesystem (src/edgedrive/pi/emulator.py) installs the same docker/edge-requirements.txt, so the two
 # cannot drift.
 #
 # Build from the repository root (on x86_64 buildx runs the arm64 steps under qemu via binfmt_misc):
@@ -10,13 +10,13 @@
 # with the key: only clients holding it are served, and the bundle's manifest must carry its MAC
 # (/models/manifest.mac: `python -m edgedrive sign-bundle DIR --key-file KEY`, or `deploy --key-file`).
 # The key file is 0600 and the server refuses a looser one, so the container runs as the key's owner:
-#   python -m edgedrive.emulator cpuinfo > /tmp/pi4-cpuinfo
+#   python -m edgedrive.pi.emulator cpuinfo > /tmp/pi4-cpuinfo
 #   docker run --rm --platform linux/arm64 -e QEMU_CPU=cortex-a72 -p 127.0.0.1:7000:7000 \
 #     --user "$(stat -c %u ~/.cache/edgedrive/keys/pil.key)" -v /tmp/pi4-cpuinfo:/proc/cpuinfo:ro \
 #     -v "$PWD/models/deployed/int8:/models:ro" -v ~/.cache/edgedrive/keys:/keys:ro edgedrive-edge
 # Under qemu-user the container sees the host's x86 /proc/cpuinfo and onnxruntime segfaults on
 # import: hence the Pi 4's mounted over it. On a real Pi 4 (64-bit OS) the image runs natively and
-# needs neither. The pipeline runs it itself with `edge.runtime=container` (src/edgedrive/containers.py:
+# needs neither. The pipeline runs it itself with `edge.runtime=container` (src/edgedrive/pi/containers.py:
 # podman here, with a local base because no registry is reachable; BASE_IMAGE is that base).
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 # The platform comes from the build (`--platform linux/arm64`), not from FROM, so one file serves both a

@@ -1,5 +1,5 @@
 # Turns an imported Debian root filesystem (`podman import --arch ...`, made by
-# src/edgedrive/containers.py because no registry is reachable on our build machine) into what
+# src/edgedrive/pi/containers.py because no registry is reachable on our build machine) into what
 # docker/pipeline.Dockerfile and docker/edge.Dockerfile expect of the public python slim image:
 # `python` and `pip` on PATH, and pip allowed to install into the system Python (python slim's own
 # Python is not Debian's, so it carries no EXTERNALLY-MANAGED marker). Users with a registry never

@@ -8,7 +8,7 @@
 #   docker run --rm -u "$(id -u):$(id -g)" -v "$PWD":/work edgedrive-pipeline dvc repro gate
 #
 # No registry is reachable on our build machine: the base is a build argument, and
-# `python -m edgedrive.containers build pipeline` builds it from a local base
+# `python -m edgedrive.pi.containers build pipeline` builds it from a local base
 # (docker/local-base.Dockerfile) with torch from the host's local wheels.
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 FROM ${BASE_IMAGE}
@@ -27,9 +27,9 @@ ENV PIP_NO_CACHE_DIR=1 \
     HOME=/home/edgedrive
 
 # git for DVC; debootstrap, qemu-user-static and proot for the emulated Pi that edge_eval and pil start
-# (src/edgedrive/emulator.py: as root, in a privileged container, as docker/compose.yaml runs it);
+# (src/edgedrive/pi/emulator.py: as root, in a privileged container, as docker/compose.yaml runs it);
 # qemu-user (bookworm's dynamic 7.2, which loads TCG plugins; qemu-user-static does not) and gcc for
-# the instruction counter that edge_count runs (src/edgedrive/insn_count.py builds its plugin).
+# the instruction counter that edge_count runs (src/edgedrive/pi/insn_count.py builds its plugin).
 # Not version-pinned: Debian's security updates replace a pinned version within weeks and the build
 # would break; the base image's suite pins the major version.
 # hadolint ignore=DL3008

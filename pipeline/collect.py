@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.collect import collect_stage
-from edgedrive.stage import stage_main
+from edgedrive.train.collect import collect_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("collect", collect_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.edge_count import edge_count_stage
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.edge_count import edge_count_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("edge_count", edge_count_stage))

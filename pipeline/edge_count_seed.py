@@ -2,9 +2,9 @@
 
 import sys
 
-from edgedrive.edge_count import edge_count_stage
-from edgedrive.seeds import seed_config
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.edge_count import edge_count_stage
+from edgedrive.studies.seeds import seed_config
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or not sys.argv[1].isdigit():

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.edge_eval import edge_eval_stage
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.edge_eval import edge_eval_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("edge_eval", edge_eval_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.export import export_stage
-from edgedrive.stage import stage_main
+from edgedrive.deploy.export import export_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("export", export_stage))

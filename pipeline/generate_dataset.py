@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.dataset import generate_dataset_stage
-from edgedrive.stage import stage_main
+from edgedrive.deploy.dataset import generate_dataset_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("generate_dataset", generate_dataset_stage))

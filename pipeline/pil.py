@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.pil import pil_stage
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.pil import pil_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("pil", pil_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.pil_realtime import pil_realtime_stage
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.pil_realtime import pil_realtime_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("pil_realtime", pil_realtime_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.quantize import quantize_stage
-from edgedrive.stage import stage_main
+from edgedrive.deploy.quantize import quantize_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("quantize", quantize_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.results import report_stage
-from edgedrive.stage import stage_main
+from edgedrive.evaluate.results import report_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("report", report_stage))

@@ -3,8 +3,8 @@ quantize, edge_eval, pil, gate) run on an extra seed's files."""
 
 import sys
 
-from edgedrive.seeds import SEED_STAGES, seed_stage
-from edgedrive.stage import stage_main
+from edgedrive.studies.seeds import SEED_STAGES, seed_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     if len(sys.argv) != 3 or sys.argv[1] not in SEED_STAGES or not sys.argv[2].isdigit():

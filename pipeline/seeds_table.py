@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.seeds import seeds_table_stage
-from edgedrive.stage import stage_main
+from edgedrive.studies.seeds import seeds_table_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("seeds_table", seeds_table_stage))

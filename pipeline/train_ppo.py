@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.ppo import train_ppo_stage
-from edgedrive.stage import stage_main
+from edgedrive.train.ppo import train_ppo_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     sys.exit(stage_main("train_ppo", train_ppo_stage))

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.seeds import train_seed_stage
-from edgedrive.stage import stage_main
+from edgedrive.studies.seeds import train_seed_stage
+from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or not sys.argv[1].isdigit():

@@ -2,8 +2,8 @@
 
 import sys
 
-from edgedrive.stage import stage_main
-from edgedrive.vae import train_vae_stage
+from edgedrive.core.stage import stage_main
+from edgedrive.train.vae import train_vae_stage
 
 if __name__ == "__main__":
     sys.exit(stage_main("train_vae", train_vae_stage))

@@ -15,13 +15,13 @@ stages:
       cmd: python pipeline/train_seed.py ${item}
       deps:
         - pipeline/train_seed.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/ppo.py
-        - src/edgedrive/agent.py
-        - src/edgedrive/rl_math.py
-        - src/edgedrive/state_env.py
-        - src/edgedrive/export.py
-        - src/edgedrive/bundle.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/train/ppo.py
+        - src/edgedrive/train/agent.py
+        - src/edgedrive/train/rl_math.py
+        - src/edgedrive/train/state_env.py
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
         - src/edgedrive/sim
         - ${paths.vae}
         - ${paths.frames}
@@ -54,9 +54,9 @@ stages:
       cmd: python pipeline/seed_stage.py generate_dataset ${item}
       deps:
         - pipeline/seed_stage.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/dataset.py
-        - src/edgedrive/episodes.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/deploy/dataset.py
+        - src/edgedrive/sim/episodes.py
         - src/edgedrive/edge/models.py
         - src/edgedrive/sim
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -76,15 +76,15 @@ stages:
       cmd: python pipeline/seed_stage.py quantize ${item}
       deps:
         - pipeline/seed_stage.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/quantize.py
-        - src/edgedrive/mixed_precision.py
-        - src/edgedrive/dataset.py
-        - src/edgedrive/episodes.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/deploy/quantize.py
+        - src/edgedrive/deploy/mixed_precision.py
+        - src/edgedrive/deploy/dataset.py
+        - src/edgedrive/sim/episodes.py
         - src/edgedrive/edge/models.py
-        - src/edgedrive/export.py
-        - src/edgedrive/bundle.py
-        - src/edgedrive/stats.py
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
+        - src/edgedrive/core/stats.py
         - src/edgedrive/sim
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.frames}
@@ -108,9 +108,9 @@ stages:
       cmd: python pipeline/seed_stage.py edge_eval ${item}
       deps:
         - pipeline/seed_stage.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/edge_eval.py
-        - src/edgedrive/emulator.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/evaluate/edge_eval.py
+        - src/edgedrive/pi/emulator.py
         - src/edgedrive/edge
         - docker/edge-requirements.txt
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -130,13 +130,13 @@ stages:
       cmd: python pipeline/edge_count_seed.py ${item}
       deps:
         - pipeline/edge_count_seed.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/edge_count.py
-        - src/edgedrive/insn_count.py
-        - src/edgedrive/insn_guest.py
-        - src/edgedrive/insn_plugin.c
-        - src/edgedrive/pi4_estimate.py
-        - src/edgedrive/emulator.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/evaluate/edge_count.py
+        - src/edgedrive/pi/insn_count.py
+        - src/edgedrive/pi/insn_guest.py
+        - src/edgedrive/pi/insn_plugin.c
+        - src/edgedrive/pi/pi4_estimate.py
+        - src/edgedrive/pi/emulator.py
         - src/edgedrive/edge
         - docker/edge-requirements.txt
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -158,10 +158,10 @@ stages:
       cmd: python pipeline/seed_stage.py pil ${item}
       deps:
         - pipeline/seed_stage.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/pil.py
-        - src/edgedrive/episodes.py
-        - src/edgedrive/emulator.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/evaluate/pil.py
+        - src/edgedrive/sim/episodes.py
+        - src/edgedrive/pi/emulator.py
         - src/edgedrive/edge
         - src/edgedrive/sim
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -184,10 +184,10 @@ stages:
       cmd: python pipeline/seed_stage.py gate ${item}
       deps:
         - pipeline/seed_stage.py
-        - src/edgedrive/seeds.py
-        - src/edgedrive/gates.py
-        - src/edgedrive/figures.py
-        - src/edgedrive/registry.py
+        - src/edgedrive/studies/seeds.py
+        - src/edgedrive/evaluate/gates.py
+        - src/edgedrive/evaluate/figures.py
+        - src/edgedrive/evaluate/registry.py
         - ${paths.seeds}/${item}/metrics/edge_eval.json
         - ${paths.seeds}/${item}/metrics/edge_count.json
         - ${paths.seeds}/${item}/metrics/pil.json
@@ -206,7 +206,7 @@ stages:
     cmd: python pipeline/seeds_table.py
     deps:
       - pipeline/seeds_table.py
-      - src/edgedrive/seeds.py
+      - src/edgedrive/studies/seeds.py
       - ${paths.metrics}/generate_dataset.json
       - ${paths.metrics}/quantize.json
       - ${paths.metrics}/edge_eval.json

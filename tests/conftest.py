@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from edgedrive.compose import compose_params
+from edgedrive.core.compose import compose_params
 
 ROOT = Path(__file__).resolve().parents[1]
 

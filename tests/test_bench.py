@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from edgedrive import bench
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
+from edgedrive.bench import training as bench
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
 
 FIGURES = (
     "sim_steps_per_s",

@@ -8,7 +8,7 @@ import math
 import mlflow
 import pytest
 
-from edgedrive.bench_edge import main
+from edgedrive.bench.edge import main
 
 pytestmark = pytest.mark.slow
 

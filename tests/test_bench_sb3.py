@@ -1,4 +1,4 @@
-"""The SB3 comparison benchmark (edgedrive.bench_sb3): its reward summary (known answers) and one real
+"""The SB3 comparison benchmark (edgedrive.bench.sb3): its reward summary (known answers) and one real
 tiny run of both trainers on the shared env wrapper. Behaviour only: the frames/s figures are printed
 and logged, not asserted against a target."""
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from edgedrive.bench_sb3 import late_reward
+from edgedrive.bench.sb3 import late_reward
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,7 +37,7 @@ def test_bench_sb3_trains_both_on_the_same_frames(tmp_path: Path) -> None:
     db = tmp_path / "mlflow.db"
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{db}", "SDL_VIDEODRIVER": "offscreen"}
     proc = subprocess.run(
-        [sys.executable, "-m", "edgedrive.bench_sb3", "--frames", "512", "--frames-per-batch", "256",
+        [sys.executable, "-m", "edgedrive.bench.sb3", "--frames", "512", "--frames-per-batch", "256",
          "--overrides", "experiment=smoke"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
     )
@@ -55,6 +55,6 @@ def test_bench_sb3_trains_both_on_the_same_frames(tmp_path: Path) -> None:
 
 def test_bench_sb3_rejects_bad_sizes(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "edgedrive.bench_sb3", "--frames", "0"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+        [sys.executable, "-m", "edgedrive.bench.sb3", "--frames", "0"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 2 and "--frames must be > 0" in proc.stderr

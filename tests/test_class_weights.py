@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from edgedrive.class_weights import (
+from edgedrive.train.class_weights import (
     class_frequencies,
     class_weights,
     colour_codes,
     per_class_squared_error,
     pixel_weights,
 )
-from edgedrive.vae import vae_loss
+from edgedrive.train.vae import vae_loss
 
 RED, GREEN, BLUE = (255, 0, 0), (0, 255, 0), (0, 0, 255)
 

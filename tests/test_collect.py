@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from edgedrive import shards
-from edgedrive.collect import collect_frames
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
+from edgedrive.train import shards
+from edgedrive.train.collect import collect_frames
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
 
 
 @pytest.fixture(scope="module")

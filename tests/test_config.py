@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from edgedrive import config as C
-from edgedrive.compose import CONF_DIR, compose_params
+from edgedrive.core import config as C
+from edgedrive.core.compose import CONF_DIR, compose_params
 
 ROOT = Path(__file__).resolve().parents[1]
 

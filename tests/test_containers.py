@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import yaml
 
-from edgedrive import containers
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.emulator import GUEST_EDGE, PI4_CPUINFO, Bind
+from edgedrive.pi import containers
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.pi.emulator import GUEST_EDGE, PI4_CPUINFO, Bind
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -230,10 +230,10 @@ def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packa
 
 def _signed_bundle(directory: Path, keys: Path) -> Path:
     """A world-readable bundle of the trivial models, its manifest signed with a new key in ``keys``."""
-    from edgedrive import bundle
-    from edgedrive.bundle_signing import sign_bundle
+    from edgedrive.deploy import bundle
+    from edgedrive.deploy.bundle_signing import sign_bundle
     from edgedrive.edge import auth
-    from edgedrive.trivial_models import actor_graph, encoder_graph, save
+    from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
     directory.mkdir(parents=True)
     rng = np.random.default_rng(0)
@@ -326,8 +326,8 @@ def test_edge_image_serves_a_signed_bundle_with_the_key_and_refuses_another_keys
 @pytest.mark.slow
 def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_repo, edge_image, tmp_path):
     """One requirements list, so the image and the emulated Pi cannot drift: bit-identical means."""
-    from edgedrive.dataset import load_dataset
-    from edgedrive.edge_eval import run_batch
+    from edgedrive.deploy.dataset import load_dataset
+    from edgedrive.evaluate.edge_eval import run_batch
 
     cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
     _, episodes = load_dataset(smoke_repo / cfg.paths.dataset)
@@ -345,7 +345,7 @@ def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_repo, ed
 
 @pytest.mark.slow
 def test_smoke_pil_episode_with_the_arm64_container_as_edge_node(smoke_repo, edge_image):
-    from edgedrive.pil import run_pil
+    from edgedrive.evaluate.pil import run_pil
 
     cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
     paths = {f.name: str(smoke_repo / getattr(cfg.paths, f.name)) for f in dataclasses.fields(cfg.paths)}

@@ -15,16 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from edgedrive import bundle, insn_count
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.edge_count import count_precisions, precision_figures
-from edgedrive.export import export_encoder
-from edgedrive.figures import version_figures
-from edgedrive.gates import Champion, read_inputs, verdicts
-from edgedrive.stage import StageError
-from edgedrive.trivial_models import actor_graph, save
-from edgedrive.vae import VAE
+from edgedrive.deploy import bundle
+from edgedrive.pi import insn_count
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.evaluate.edge_count import count_precisions, precision_figures
+from edgedrive.deploy.export import export_encoder
+from edgedrive.evaluate.figures import version_figures
+from edgedrive.evaluate.gates import Champion, read_inputs, verdicts
+from edgedrive.core.stage import StageError
+from edgedrive.bench.trivial_models import actor_graph, save
+from edgedrive.train.vae import VAE
 
 pytestmark = pytest.mark.slow
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -126,7 +127,7 @@ def test_a_qemu_without_plugins_fails_the_stage_closed(tmp_path, monkeypatch, bu
     rng = np.random.default_rng(0)
     np.savez(dataset / "episode_000.npz", pixels=rng.integers(0, 7, (4, 80, 160, 3), dtype=np.uint8),
              nav=rng.normal(size=(4, 5)).astype(np.float32))
-    from edgedrive.shards import sha256_file
+    from edgedrive.train.shards import sha256_file
 
     (dataset / "episodes.json").write_text(json.dumps({"episodes": [
         {"file": "episode_000.npz", "sha256": sha256_file(dataset / "episode_000.npz")}]}))

@@ -17,8 +17,8 @@ import pytest
 from edgedrive.edge import auth, models
 from edgedrive.edge import protocol as p
 from edgedrive.edge.models import ModelFileError, read_model_file
-from edgedrive.trivial_models import actor_graph, encoder_graph
-from edgedrive.trivial_models import save as save_model
+from edgedrive.bench.trivial_models import actor_graph, encoder_graph
+from edgedrive.bench.trivial_models import save as save_model
 from test_edge_server import AuthClient, connect, observation, start_server, stop_server
 
 # --- read_model_file --------------------------------------------------------------------------------------

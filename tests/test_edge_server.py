@@ -25,8 +25,8 @@ from edgedrive.edge import auth, batch
 from edgedrive.edge import protocol as p
 from edgedrive.edge.models import ModelIntegrityError, NonFiniteOutput, load_policy_pair, sha256_file
 
-from edgedrive.trivial_models import BLOCKS, C, H, LATENT, NAV, W, actor_graph, encoder_graph
-from edgedrive.trivial_models import save as _save
+from edgedrive.bench.trivial_models import BLOCKS, C, H, LATENT, NAV, W, actor_graph, encoder_graph
+from edgedrive.bench.trivial_models import save as _save
 
 SIGMA, SEED = 0.2, 7
 

@@ -17,10 +17,10 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper, save_model
 
-from edgedrive import emulator
-from edgedrive.compose import compose_params
-from edgedrive.config import EdgeConfig, from_dict
-from edgedrive.emulator import EmulatedPi, EmulatorError
+from edgedrive.pi import emulator
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import EdgeConfig, from_dict
+from edgedrive.pi.emulator import EmulatedPi, EmulatorError
 
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "src"

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edgedrive.compose import compose_params
-from edgedrive.config import Config, from_dict
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import Config, from_dict
 from edgedrive.sim import palette
 from edgedrive.sim.controller import LaneFollower
 from edgedrive.sim.env import OUTCOMES, DriveEnv
@@ -448,8 +448,8 @@ def torchrl_env(cfg: Config, tmp_path: Path):
     """make_torchrl_env with a freshly initialised VAE (torch threads restored afterwards)."""
     import torch
 
-    from edgedrive.ppo import make_torchrl_env
-    from edgedrive.vae import VAE, save_vae
+    from edgedrive.train.ppo import make_torchrl_env
+    from edgedrive.train.vae import VAE, save_vae
 
     threads = torch.get_num_threads()
     torch.manual_seed(0)
@@ -489,8 +489,8 @@ def test_state_observation_is_clipped_latent_and_scaled_nav(cfg: Config, tmp_pat
     """The wrapper both trainers use: state = clip(VAE mean of the frame) ++ (nav - nav_center) / nav_scale."""
     import torch
 
-    from edgedrive.state_env import make_state_env
-    from edgedrive.vae import VAE, MeanEncoder, load_vae, save_vae
+    from edgedrive.train.state_env import make_state_env
+    from edgedrive.train.vae import VAE, MeanEncoder, load_vae, save_vae
 
     threads = torch.get_num_threads()
     torch.manual_seed(0)

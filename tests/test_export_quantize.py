@@ -16,14 +16,15 @@ import onnx.numpy_helper
 import pytest
 import torch
 
-from edgedrive import bundle, shards
-from edgedrive.compose import compose_params
-from edgedrive.config import Config, from_dict
-from edgedrive.export import export_stage, ort_session
-from edgedrive.ppo import build_agent, save_policy
-from edgedrive.quantize import quantize_stage
-from edgedrive.stage import StageError
-from edgedrive.vae import VAE, save_vae
+from edgedrive.deploy import bundle
+from edgedrive.train import shards
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import Config, from_dict
+from edgedrive.deploy.export import export_stage, ort_session
+from edgedrive.train.ppo import build_agent, save_policy
+from edgedrive.deploy.quantize import quantize_stage
+from edgedrive.core.stage import StageError
+from edgedrive.train.vae import VAE, save_vae
 
 pytestmark = pytest.mark.slow  # real export and quantize stages (about 20 s in all)
 
@@ -222,8 +223,8 @@ def test_int8_is_static_qdq(staged, name):
 
 def test_edge_actor_equals_the_trained_actor_on_the_state() -> None:
     """The export graph's split first layer computes what ActorMean(StateBuilder(...)) computes."""
-    from edgedrive.agent import ActorMean, StateBuilder
-    from edgedrive.export import EdgeActor
+    from edgedrive.train.agent import ActorMean, StateBuilder
+    from edgedrive.deploy.export import EdgeActor
 
     torch.manual_seed(0)
     actor, builder = ActorMean(100, [32, 16]).eval(), StateBuilder(1.5, [0.7, 0.2, 0.3, 0.4, 0.1], [6.0, 0.0, 0.1, 0.0, 0.0])
@@ -257,7 +258,7 @@ def _input_scales(model: onnx.ModelProto) -> dict[str, float]:
 def test_int8_actor_quantizes_latent_and_nav_apart(staged, tmp_path):
     """No Concat of latent and nav in the actor graph: with the nav layer quantized too, each input gets
     its own INT8 scale (the standardised nav features do not share the latent's range)."""
-    from edgedrive.quantize import output_layer, preprocess, quantize_int8
+    from edgedrive.deploy.quantize import output_layer, preprocess, quantize_int8
 
     fp32 = onnx_root(staged) / "fp32" / "actor.onnx"
     assert "Concat" not in {n.op_type for n in onnx.load(str(fp32)).graph.node}
@@ -282,7 +283,7 @@ def _float_and_int8_layers(model: onnx.ModelProto) -> tuple[set[str], set[str]]:
 def test_int8_bundle_keeps_float_exactly_the_reported_layers(staged):
     """quantize.json's int8_float_nodes (the fixed output layer + what the search chose) are the layers
     that read float weights in the INT8 bundle; every other layer reads INT8 weights."""
-    from edgedrive.quantize import output_layer
+    from edgedrive.deploy.quantize import output_layer
 
     cfg: Config = staged["cfg"]
     metrics = json.loads((Path(cfg.paths.metrics) / "quantize.json").read_text())
@@ -324,7 +325,7 @@ def test_output_bias_correction_known_answer(tmp_path):
     """The 'int8' pipeline's inputs are the fp32 ones shifted by a constant (a biased encoder) and its
     layer's bias is off by 0.1: the correction is exactly the mean output difference, and after it
     the mean error over the calibration inputs is zero."""
-    from edgedrive.quantize import correct_output_bias, layer_outputs
+    from edgedrive.deploy.quantize import correct_output_bias, layer_outputs
 
     rng = np.random.default_rng(0)
     weight = rng.normal(size=(2, 3)).astype(np.float32)
@@ -350,8 +351,8 @@ def test_output_bias_correction_known_answer(tmp_path):
 def test_int8_actor_output_bias_is_corrected_on_the_calibration_frames(staged):
     """quantize.bias_correction: the int8 pipeline's action means carry no mean offset from the fp32
     ones on the calibration frames (in the pre-tanh output), and the correction is reported."""
-    from edgedrive.export import run_bundle
-    from edgedrive.quantize import calibration_set, layer_outputs, output_layer
+    from edgedrive.deploy.export import run_bundle
+    from edgedrive.deploy.quantize import calibration_set, layer_outputs, output_layer
 
     cfg: Config = staged["cfg"]
     assert cfg.quantize.bias_correction

@@ -9,9 +9,9 @@ import math
 
 import pytest
 
-from edgedrive.config import GatesConfig
-from edgedrive.figures import Figure, version_figures
-from edgedrive.gates import (ABSOLUTE, Champion, check, gate_markdown, gate_metrics, informational, verdicts,
+from edgedrive.core.config import GatesConfig
+from edgedrive.evaluate.figures import Figure, version_figures
+from edgedrive.evaluate.gates import (ABSOLUTE, Champion, check, gate_markdown, gate_metrics, informational, verdicts,
                              verdicts_from_metrics)
 
 GATES = GatesConfig(

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edgedrive import insn_count
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.emulator import GUEST_PYTHON
-from edgedrive.insn_count import CountError, Counts, marker, parse_counts
-from edgedrive.trivial_models import actor_graph, encoder_graph, save
+from edgedrive.pi import insn_count
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.pi.emulator import GUEST_PYTHON
+from edgedrive.pi.insn_count import CountError, Counts, marker, parse_counts
+from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 GUEST_ENV = insn_count.guest_env(SRC)
@@ -116,7 +116,7 @@ def counter(tmp_path_factory):
 
 
 def _loop_program(n: int) -> list[str]:
-    code = ("from edgedrive.insn_count import mark\n"
+    code = ("from edgedrive.pi.insn_count import mark\n"
             "mark(3, False)\n"
             f"s = 0\nfor i in range({n}):\n    s += i * i\n"
             "mark(3, True)\n")

@@ -13,9 +13,9 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from edgedrive.compose import compose_params
-from edgedrive.config import ConfigError, from_dict, validate
-from edgedrive.mixed_precision import Layer, greedy_float_layers, quantizable_layers
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import ConfigError, from_dict, validate
+from edgedrive.deploy.mixed_precision import Layer, greedy_float_layers, quantizable_layers
 
 # ---- known answers --------------------------------------------------------------------------------
 
@@ -108,10 +108,10 @@ def exported(tmp_path_factory):
     """A small VAE and policy exported to an fp32 bundle, with collect-like shards (see test_export_quantize)."""
     import torch
 
-    from edgedrive import shards
-    from edgedrive.export import export_stage
-    from edgedrive.ppo import build_agent, save_policy
-    from edgedrive.vae import save_vae
+    from edgedrive.train import shards
+    from edgedrive.deploy.export import export_stage
+    from edgedrive.train.ppo import build_agent, save_policy
+    from edgedrive.train.vae import save_vae
     from test_export_quantize import LATENT, road_frames, small_vae
 
     root = tmp_path_factory.mktemp("mixed_precision")
@@ -140,8 +140,8 @@ def exported(tmp_path_factory):
 
 
 def _search(cfg, root, budget: float, max_float: int):
-    from edgedrive import shards
-    from edgedrive.quantize import Int8Builder, calibration_set, search_frames, search_int8
+    from edgedrive.train import shards
+    from edgedrive.deploy.quantize import Int8Builder, calibration_set, search_frames, search_int8
 
     q = dataclasses.replace(cfg.quantize, rmse_budget=budget, max_float_layers=max_float)
     cfg = dataclasses.replace(cfg, quantize=q)
@@ -156,7 +156,7 @@ def _search(cfg, root, budget: float, max_float: int):
 
 
 def test_search_keeps_layers_float_until_a_tight_budget_is_met(exported):
-    from edgedrive.quantize import bundle_rmse
+    from edgedrive.deploy.quantize import bundle_rmse
 
     cfg, root = exported
     _, search, loose = _search(cfg, root, budget=1.0, max_float=4)
@@ -190,8 +190,8 @@ def test_search_keeps_layers_float_until_a_tight_budget_is_met(exported):
 
 
 def test_quantize_stage_that_cannot_meet_its_budget_fails_and_writes_nothing(exported, monkeypatch):
-    from edgedrive.quantize import quantize_stage
-    from edgedrive.stage import StageError
+    from edgedrive.deploy.quantize import quantize_stage
+    from edgedrive.core.stage import StageError
 
     cfg, root = exported
     cfg = dataclasses.replace(cfg, quantize=dataclasses.replace(cfg.quantize, rmse_budget=1e-9, max_float_layers=1))
@@ -206,7 +206,7 @@ def test_quantize_stage_that_cannot_meet_its_budget_fails_and_writes_nothing(exp
 
 @pytest.mark.parametrize(("n", "expected"), [(1024, 32), (96, 32), (86, 2), (31, 31), (37, 1), (1, 1)])
 def test_calibration_batches_are_of_one_size(n, expected):
-    from edgedrive.quantize import ArrayReader, equal_batch
+    from edgedrive.deploy.quantize import ArrayReader, equal_batch
 
     assert equal_batch(n) == expected
     reader = ArrayReader({"x": np.zeros((n, 3), np.float32)})

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edgedrive import insn_count
-from edgedrive import pi4_calibration as pc
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.emulator import GUEST_PYTHON
-from edgedrive.pi4_calibration import Block, CalibrationError, McaSummary, PricedBlock, Profile
-from edgedrive.trivial_models import actor_graph, encoder_graph, save
+from edgedrive.pi import insn_count
+from edgedrive.pi import pi4_calibration as pc
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.pi.emulator import GUEST_PYTHON
+from edgedrive.pi.pi4_calibration import Block, CalibrationError, McaSummary, PricedBlock, Profile
+from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 NOP, RET = "1f2003d5", "c0035fd6"  # nop; ret (little-endian arm64 encodings)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from edgedrive.pi4_estimate import estimate_band, estimate_ms, loop_band
+from edgedrive.pi.pi4_estimate import estimate_band, estimate_ms, loop_band
 
 
 def test_estimate_ms_known_answers():

@@ -15,9 +15,9 @@ import pytest
 import yaml
 
 from conftest import _run
-from edgedrive.config import from_dict
+from edgedrive.core.config import from_dict
 from edgedrive.edge import auth
-from edgedrive.pil import EdgeClient, EdgeNode, EdgeUnreachable, PilFailed, client_for, run_pil
+from edgedrive.evaluate.pil import EdgeClient, EdgeNode, EdgeUnreachable, PilFailed, client_for, run_pil
 
 pytestmark = pytest.mark.slow
 

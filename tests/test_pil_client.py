@@ -21,13 +21,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from edgedrive import bundle, containers, emulator
-from edgedrive.compose import compose_params
-from edgedrive.config import flatten, from_dict
+from edgedrive.deploy import bundle
+from edgedrive.pi import containers, emulator
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import flatten, from_dict
 from edgedrive.edge import auth
 from edgedrive.edge import protocol as p
-from edgedrive.episodes import EpisodeAborted
-from edgedrive.pil import (
+from edgedrive.sim.episodes import EpisodeAborted
+from edgedrive.evaluate.pil import (
     GUEST_KEYS,
     SAFE_ACTION,
     EdgeAuthFailed,
@@ -48,7 +49,7 @@ from edgedrive.pil import (
     summarise_latency,
 )
 from edgedrive.sim.env import OUTCOMES
-from edgedrive.stage import StageError
+from edgedrive.core.stage import StageError
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
@@ -491,7 +492,7 @@ def test_latency_summaries_of_no_replies_do_not_warn():
 
 # ---- the key in EdgeNode -------------------------------------------------------------------------
 def _trivial_bundle(root: Path, precision: str = "int8") -> Path:
-    from edgedrive.trivial_models import actor_graph, encoder_graph, save
+    from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
     rng = np.random.default_rng(0)
     root.mkdir(parents=True)
@@ -727,7 +728,7 @@ def _lane_keeper_bundle(root: Path) -> Path:
     speed, lane offset and heading error): it drives the route long enough for a stall to matter."""
     from onnx import TensorProto, helper, numpy_helper
 
-    from edgedrive.trivial_models import LATENT, NAV, encoder_graph, save
+    from edgedrive.bench.trivial_models import LATENT, NAV, encoder_graph, save
 
     w = np.zeros((LATENT + NAV, 2), np.float32)
     w[LATENT + 0, 0] = -0.4  # throttle: 0.4 per m/s below the target speed
@@ -752,7 +753,7 @@ def _lane_keeper_bundle(root: Path) -> Path:
 def test_stall_trial_against_the_real_server(tmp_path):
     """The edge process frozen for real (SIGSTOP) 1 s into a 5 Hz episode: the safe action comes after
     safe_after_ms, the answer that lands after SIGCONT is stale and dropped, and the car drives on."""
-    from edgedrive.pil_realtime import stall_line, stall_trial
+    from edgedrive.evaluate.pil_realtime import stall_line, stall_trial
 
     _lane_keeper_bundle(tmp_path / "onnx" / "int8")
     (tmp_path / "metrics").mkdir()

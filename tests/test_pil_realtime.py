@@ -1,4 +1,4 @@
-"""Known answers of the real-time PIL summaries (edgedrive.pil_realtime); the stage itself runs for real
+"""Known answers of the real-time PIL summaries (edgedrive.evaluate.pil_realtime); the stage itself runs for real
 in the smoke pipeline (test_pipeline.py)."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import dataclasses
 
 import pytest
 
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.pil_realtime import markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.evaluate.pil_realtime import markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
 
 
 def _report(rows, distance_ratio=0.5, reward_ratio=0.25):

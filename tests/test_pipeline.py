@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from conftest import ROOT, _dvc, _run
-from edgedrive.compose import compose_params
+from edgedrive.core.compose import compose_params
 
 pytestmark = pytest.mark.slow
 STAGES = {
@@ -143,8 +143,8 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
 
 
 def test_replay_reproduces_every_recorded_episode(smoke_repo):
-    """``python -m edgedrive.replay`` drives generate_dataset's episodes again and finds the records."""
-    proc = _run([sys.executable, "-m", "edgedrive.replay", "--last", "3"], cwd=smoke_repo, timeout=300)
+    """``python -m edgedrive.evaluate.replay`` drives generate_dataset's episodes again and finds the records."""
+    proc = _run([sys.executable, "-m", "edgedrive.evaluate.replay", "--last", "3"], cwd=smoke_repo, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     episodes = json.loads((smoke_repo / "metrics/generate_dataset.json").read_text())["episodes"]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("episode ")]

@@ -8,11 +8,11 @@ import dataclasses
 import pytest
 import torch
 
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.ppo import build_agent, load_policy, make_collector
-from edgedrive.stage import StageError
-from edgedrive.vae import VAE, save_vae
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.train.ppo import build_agent, load_policy, make_collector
+from edgedrive.core.stage import StageError
+from edgedrive.train.vae import VAE, save_vae
 
 
 @pytest.fixture()
@@ -65,8 +65,8 @@ def test_finals_keep_the_finalist_that_drove_best_and_its_weights(smoke_cfg, tmp
     the same reward (evaluation is seeded), and the finals rank by completed routes, then reward."""
     import mlflow
 
-    from edgedrive.ppo import FINALS_SEED_OFFSET, evaluate, round_rank, train
-    from edgedrive.vae import MeanEncoder, load_vae
+    from edgedrive.train.ppo import FINALS_SEED_OFFSET, evaluate, round_rank, train
+    from edgedrive.train.vae import MeanEncoder, load_vae
 
     monkeypatch.chdir(tmp_path)  # the resumable checkpoint's relative path lands here
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from conftest import ROOT
-from edgedrive.results import main
+from edgedrive.evaluate.results import main
 
 
 def test_readme_results_are_rendered_from_the_committed_files():
@@ -13,7 +13,7 @@ def test_readme_results_are_rendered_from_the_committed_files():
 def test_stale_inputs_names_the_changed_files(tmp_path):
     import hashlib
 
-    from edgedrive.results import seeds, stale_inputs
+    from edgedrive.evaluate.results import seeds, stale_inputs
 
     (tmp_path / "metrics").mkdir()
     (tmp_path / "metrics" / "gate.json").write_text('{"passed": true}')
@@ -58,7 +58,7 @@ def _copy_results(tmp_path):
 
 
 def test_the_readme_quotes_the_reports_summary_and_check_catches_either_edited(tmp_path, capsys):
-    from edgedrive.results import REPORT, quoted_summary, readme_block
+    from edgedrive.evaluate.results import REPORT, quoted_summary, readme_block
 
     root = _copy_results(tmp_path)
     summary = quoted_summary((root / REPORT).read_text())

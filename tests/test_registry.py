@@ -173,7 +173,7 @@ def test_pyfunc_loads_and_acts_on_a_frame_in_a_fresh_process(gated_on_server, ml
 
 def test_the_version_page_shows_the_verdict_and_after_promote_the_champion(gated_on_server, mlflow_server, tmp_path):
     """Headless Chromium on the MLflow UI: what a person sees."""
-    from edgedrive.registry_page import browser, page_text, version_url
+    from edgedrive.evaluate.registry_page import browser, page_text, version_url
 
     repo = gated_on_server
     version = _alias(mlflow_server, "int8", "candidate")["version"]
@@ -246,7 +246,7 @@ def test_deploy_with_a_key_signs_the_deployed_manifest(gated_on_server, mlflow_s
 # ---- sign-bundle: the candidate's MAC, for an edge node holding the key ------------------------------
 def _bundle(directory: Path) -> Path:
     """A bundle whose files are stand-ins (verify_bundle hashes them, nothing parses them)."""
-    from edgedrive import bundle
+    from edgedrive.deploy import bundle
 
     directory.mkdir(parents=True)
     for name in bundle.FILES:
@@ -375,7 +375,7 @@ def test_a_metric_rewritten_after_the_gate_is_refused(gated_on_server, mlflow_se
 
 
 def test_scripts_dev_ui_links_open_the_runs_and_the_models(gated_on_server, mlflow_server):
-    from edgedrive.ui_links import links
+    from edgedrive.evaluate.ui_links import links
 
     lines = links(mlflow_server, 5000)
     experiment = _get(mlflow_server, "/api/2.0/mlflow/experiments/get-by-name", experiment_name="edgedrive")["experiment"]

@@ -8,9 +8,9 @@ import math
 
 import pytest
 
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
-from edgedrive.replay import LOOK_AHEAD_M, vehicle_ahead, time_to_collision
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
+from edgedrive.evaluate.replay import LOOK_AHEAD_M, vehicle_ahead, time_to_collision
 from edgedrive.sim.env import DriveEnv
 
 

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from edgedrive.compose import compose_params
-from edgedrive.config import from_dict
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import from_dict
 from edgedrive.sim.reward import (
     FAILURES,
     RewardParams,

@@ -9,9 +9,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from edgedrive.agent import state_dim
-from edgedrive.ppo import build_agent, exploration_sigma, make_advantage
-from edgedrive.rl_math import gae_reference, sigma_schedule
+from edgedrive.train.agent import state_dim
+from edgedrive.train.ppo import build_agent, exploration_sigma, make_advantage
+from edgedrive.train.rl_math import gae_reference, sigma_schedule
 
 
 @pytest.mark.parametrize(
@@ -61,8 +61,8 @@ def test_gae_constant_reward_bootstraps_to_one_over_one_minus_gamma(gamma):
 @pytest.mark.parametrize("lmbda", [0.0, 0.95, 1.0])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_torchrl_gae_as_configured_matches_reference(lmbda, seed):
-    from edgedrive.compose import compose_params
-    from edgedrive.config import from_dict
+    from edgedrive.core.compose import compose_params
+    from edgedrive.core.config import from_dict
 
     cfg = from_dict(compose_params(["experiment=smoke", f"ppo.lmbda={lmbda}"]))
     torch.manual_seed(seed)
@@ -102,7 +102,7 @@ def test_torchrl_gae_as_configured_matches_reference(lmbda, seed):
 
 
 def test_selection_score_and_best_round_known_answers():
-    from edgedrive.ppo import best_round, selection_score
+    from edgedrive.train.ppo import best_round, selection_score
 
     assert selection_score([{"reward": 10.0}, {"reward": 20.0}, {"reward": 0.0}]) == 10.0
     with pytest.raises(ValueError):
@@ -117,7 +117,7 @@ def test_selection_score_and_best_round_known_answers():
 
 
 def test_top_rounds_known_answers():
-    from edgedrive.ppo import top_rounds
+    from edgedrive.train.ppo import top_rounds
 
     rounds = [{"iteration": 12, "completed": 3, "reward": 5.0}, {"iteration": 24, "completed": 5, "reward": 1.0},
               {"iteration": 36, "completed": 3, "reward": 9.0}, {"iteration": 48, "completed": 3, "reward": 5.0},
@@ -130,7 +130,7 @@ def test_top_rounds_known_answers():
 def test_grad_norm_known_answer():
     import torch
 
-    from edgedrive.ppo import grad_norm
+    from edgedrive.train.ppo import grad_norm
 
     a, b, c = torch.zeros(2, requires_grad=True), torch.zeros(1, requires_grad=True), torch.zeros(3, requires_grad=True)
     a.grad, b.grad = torch.tensor([3.0, 0.0]), torch.tensor([4.0])
@@ -139,7 +139,7 @@ def test_grad_norm_known_answer():
 
 
 def test_linear_lr_known_answers():
-    from edgedrive.rl_math import linear_lr
+    from edgedrive.train.rl_math import linear_lr
 
     assert linear_lr(0, 1000, 1e-3, 0.1) == pytest.approx(1e-3)
     assert linear_lr(500, 1000, 1e-3, 0.1) == pytest.approx(0.55e-3)

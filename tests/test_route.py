@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from edgedrive.compose import compose_params
-from edgedrive.config import Config, from_dict
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import Config, from_dict
 from edgedrive.sim.controller import LaneFollower
 from edgedrive.sim.env import OUTCOMES, DriveEnv
 from edgedrive.sim.route import Route, last_checkpoint, wrap_angle, wrap_delta

@@ -1,4 +1,4 @@
-"""The training-seed study (edgedrive.seeds, seeds/dvc.yaml): known answers of its summaries, its
+"""The training-seed study (edgedrive.studies.seeds, seeds/dvc.yaml): known answers of its summaries, its
 per-seed config, and the real seed pipeline on the smoke config."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from edgedrive.compose import compose_params
-from edgedrive.config import ConfigError, from_dict
-from edgedrive.seeds import across_seeds, markdown_table, seed_config, seed_row
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import ConfigError, from_dict
+from edgedrive.studies.seeds import across_seeds, markdown_table, seed_config, seed_row
 
 from conftest import _dvc, _run
 
@@ -119,7 +119,7 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
     metrics = json.loads(out.stdout.strip().splitlines()[-1])
     assert metrics["seeds/distance_m_mean"] == pytest.approx(table["across_seeds"]["distance_m"]["mean"])
     # the results report and the README's block render from this repository's files alone
-    from edgedrive.results import REPORT, render, report
+    from edgedrive.evaluate.results import REPORT, render, report
 
     full = report(smoke_repo)
     assert (smoke_repo / REPORT).read_text() == full  # the report stage wrote it

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from edgedrive.stats import median_spread, rmse_vs_reference
+from edgedrive.core.stats import median_spread, rmse_vs_reference
 
 
 def test_rmse_known_answers():

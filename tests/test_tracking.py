@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from edgedrive import tracking
+from edgedrive.core import tracking
 
 DVC_PID = 4242
 DVC_TICKS = 123456

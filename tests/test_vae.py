@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from edgedrive import shards
-from edgedrive.compose import compose_params
-from edgedrive.config import Config, from_dict
-from edgedrive.stage import StageError
-from edgedrive.vae import VAE, Decoder, Encoder, MeanEncoder, load_vae, save_vae, train_vae_stage, vae_loss
+from edgedrive.train import shards
+from edgedrive.core.compose import compose_params
+from edgedrive.core.config import Config, from_dict
+from edgedrive.core.stage import StageError
+from edgedrive.train.vae import VAE, Decoder, Encoder, MeanEncoder, load_vae, save_vae, train_vae_stage, vae_loss
 
 H, W = 80, 160
 

@@ -1,5 +1,5 @@
 # INT8: static QDQ, per-channel weights, activation ranges calibrated on collect frames and on frames
-# of the fp32 policy's own driving (never the evaluation dataset's episodes). Which layers stay float is searched per trained model (edgedrive.mixed_precision):
+# of the fp32 policy's own driving (never the evaluation dataset's episodes). Which layers stay float is searched per trained model (edgedrive.deploy.mixed_precision):
 # the fewest that bring the action-mean RMSE against fp32 within rmse_budget on the search frames.
 # What was tried before the search, and on which models: docs/quantization-history.md.
 calibration_frames: 512

@@ -1,7 +1,7 @@
 """``python -m edgedrive``: project commands beside the DVC stages.
 
   compose [OVERRIDES...] [--out params.yaml]   compose conf/ with Hydra into params.yaml
-  bench [ARGS...]                              simulator and training throughput (see edgedrive.bench)
+  bench [ARGS...]                              simulator and training throughput (see edgedrive.bench.training)
   promote VERSION [--precision int8]           alias "champion" on a version whose recomputed verdict passes
   deploy [--model URI] [--out DIR] [--key-file K]
                                                the bundle of a registered version (default @champion), checked;
@@ -46,13 +46,13 @@ def main(argv: list[str] | None = None) -> int:
     ver = sub.add_parser("versions", help="the registry side by side: verdicts, RMSE, counts, Pi 4 band, vs champion")
     ver.add_argument("--tracking-uri", default=None, help=uri_help)
     if argv[:1] == ["bench"]:
-        from edgedrive.bench import main as bench_main
+        from edgedrive.bench.training import main as bench_main
 
         return bench_main(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "compose":
-        from edgedrive.compose import write_params
-        from edgedrive.config import ConfigError
+        from edgedrive.core.compose import write_params
+        from edgedrive.core.config import ConfigError
 
         try:
             write_params(Path(args.out), args.overrides)
@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _sign_bundle_command(args) -> int:
-    from edgedrive.bundle_signing import sign_bundle
-    from edgedrive.stage import StageError
+    from edgedrive.deploy.bundle_signing import sign_bundle
+    from edgedrive.core.stage import StageError
 
     try:
         print(sign_bundle(args.bundle, args.key_file, args.out))
@@ -80,10 +80,10 @@ def _sign_bundle_command(args) -> int:
 
 
 def _registry_command(args) -> int:
-    from edgedrive import registry
-    from edgedrive.config import load
-    from edgedrive.stage import StageError
-    from edgedrive.tracking import tracking_uri
+    from edgedrive.evaluate import registry
+    from edgedrive.core.config import load
+    from edgedrive.core.stage import StageError
+    from edgedrive.core.tracking import tracking_uri
 
     uri = args.tracking_uri or tracking_uri(load("params.yaml"))
     try:

@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from edgedrive.config import EnvConfig
+from edgedrive.core.config import EnvConfig
 from edgedrive.sim.renderer import SemanticRenderer
 from edgedrive.sim.reward import FAILURES, RewardParams, failure_reason, step_reward
 from edgedrive.sim.route import Pose, Route, last_checkpoint, wrap_delta

@@ -20,7 +20,7 @@ import pygame  # noqa: E402  (after the prompt is silenced)
 from highway_env.road.lane import AbstractLane, LineType  # noqa: E402
 from highway_env.road.road import RoadNetwork  # noqa: E402
 
-from edgedrive.config import ImageConfig  # noqa: E402
+from edgedrive.core.config import ImageConfig  # noqa: E402
 from edgedrive.sim import palette  # noqa: E402
 
 MARKING_PX = 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from edgedrive.config import EnvConfig
+from edgedrive.core.config import EnvConfig
 
 KMH_PER_MS = 3.6
 

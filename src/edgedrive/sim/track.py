@@ -14,7 +14,7 @@ from highway_env.envs.racetrack_env import ConnectedLaneRacetrackEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
-from edgedrive.config import EnvConfig
+from edgedrive.core.config import EnvConfig
 from edgedrive.sim.route import Route
 
 KMH_PER_MS = 3.6

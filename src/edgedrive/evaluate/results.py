@@ -1,0 +1,379 @@
+"""The results, rendered from the files the pipeline wrote (``metrics/``, ``reports/``), so that no figure
+in the README or the results report is typed by hand.
+
+``python -m edgedrive.evaluate.results --report`` (the ``report`` stage) writes ``reports/results.md``: the
+thesis-vs-ours summary and every table behind it. ``--write`` puts the README's block between its markers:
+the summary, quoted from ``reports/results.md``, the reproducible outputs' hashes (``dvc.lock``) and the
+seed study's status. ``--check`` exits 1 when either is not what the committed files render (a test runs
+it). The thesis's own figures (its Tables 5.3 to 5.7) are the constants below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import yaml
+
+BEGIN = "<!-- results: rendered by `python -m edgedrive.evaluate.results --write` from metrics/ and reports/; do not edit -->"
+END = "<!-- /results -->"
+SUMMARY_BEGIN = "<!-- summary -->"
+SUMMARY_END = "<!-- /summary -->"
+REPORT = "reports/results.md"
+
+THESIS = {
+    "size": {"encoder": ("52.6 MB", "26.8 MB", "13.45 MB"), "actor": ("988 KB", "456 KB", "233 KB")},
+    "rmse": {"fp16": "0.00764", "int8": "0.00860"},
+    "inference": {"fp32": "33.01 ms (GPU)", "fp16": "75.45 ms (Pi)", "int8": "36.85 ms (Pi)"},
+    "host": {"distance": "478.8 m avg, 7 of 10 reached 500 m", "reward": "1502.5", "latency": "33.01 ms",
+             "speed": "17.73 km/h"},
+    "pil": {"distance": "407.4 m (85.1 % of host)", "reward": "1236.97 (82.3 % of host)", "loop": "118.45 ms",
+            "comm": "81.6 ms", "speed": "12.92 km/h"},
+}
+PRECISIONS = ("fp32", "fp16", "int8")
+
+
+def _json(root: Path, rel: str) -> dict:
+    path = root / rel
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run the pipeline (bash scripts/dev repro) first")
+    return json.loads(path.read_text())
+
+
+def _text(root: Path, rel: str) -> str:
+    path = root / rel
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run the pipeline (bash scripts/dev repro) first")
+    return path.read_text().strip()
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB" if n >= 1e6 else f"{n / 1e3:.0f} KB"
+
+
+def training(root: Path) -> str:
+    collect, vae, ppo = (_json(root, f"metrics/{n}.json") for n in ("collect", "train_vae", "train_ppo"))
+    lines = [
+        "**Training** (`metrics/collect.json`, `metrics/train_vae.json`, `metrics/train_ppo.json`)",
+        "",
+        "| stage | what | time |",
+        "|---|---|---|",
+        f"| collect | {collect['frames']:,} frames, {collect['episodes']} episodes | {collect['seconds'] / 60:.1f} min |",
+        f"| train_vae | {vae['epochs']} epochs; validation squared error per pixel value {vae['val_mse_per_pixel']:.4f} | "
+        f"{vae['seconds'] / 60:.1f} min |",
+        f"| train_ppo | {ppo['frames']:,} frames, {ppo['episodes']:,} episodes, median {ppo['frames_per_s_median']:.0f} frames/s; "
+        f"kept iteration {ppo['selected_iteration']} ({ppo['selected_frames']:,} frames), finals "
+        f"{ppo['selected_final_completed']} of {ppo['final_episodes']} completed | {ppo['seconds'] / 60:.1f} min |",
+    ]
+    return "\n".join(lines)
+
+
+REPRODUCED = ("collect", "train_vae", "train_ppo", "export", "quantize")
+"""The stages whose cached outputs are byte-for-byte the same from any run of the same params and seed."""
+
+
+def outputs(root: Path) -> str:
+    """The content hashes ``dvc.lock`` records for the reproducible stages' cached outputs."""
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    lines = ["**Outputs** (`dvc.lock`: what a fresh clone's `dvc repro` writes again, byte for byte)", "",
+             "| stage | output | md5 |", "|---|---|---|"]
+    for stage in REPRODUCED:
+        for out in lock[stage].get("outs", []):
+            if out.get("md5") and out["path"].startswith(("data/", "models/")):
+                lines.append(f"| {stage} | `{out['path']}` | `{out['md5']}` |")
+    return "\n".join(lines)
+
+
+def sizes(root: Path) -> str:
+    q = _json(root, "metrics/quantize.json")
+    size = q["size_bytes"]
+    lines = [
+        "**Table 5.3: model sizes** (`metrics/quantize.json`)",
+        "",
+        "| model | thesis fp32 | thesis fp16 | thesis int8 | ours fp32 | ours fp16 | ours int8 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for model in ("encoder", "actor"):
+        lines.append(f"| {model} | " + " | ".join(THESIS["size"][model]) + " | "
+                     + " | ".join(_mb(size[p][model]) for p in PRECISIONS) + " |")
+    return "\n".join(lines)
+
+
+def int8_search(root: Path) -> str:
+    q = _json(root, "metrics/quantize.json")
+    s = q["int8_search"]
+    kept = s["float_layers"]
+    fixed = s["fixed_float"]
+    layer = lambda k: f"`{k.split(':', 1)[1]}` ({k.split(':', 1)[0].removesuffix('.onnx')})"  # noqa: E731
+    chosen = ", ".join(layer(k) for k in kept) if kept else "none"
+    return "\n".join([
+        f"**INT8 mixed precision** (`metrics/quantize.json`, `reports/quantize.md`): budget {q['rmse_budget']:g} on "
+        f"{s['search_frames']:,} search frames; {len(s['layers'])} quantizable layers, {s['bundles_measured']} bundles "
+        f"measured. Kept float by the search: {chosen}; always float: {', '.join(layer(k) for k in fixed) or 'none'}. "
+        f"Search-frame RMSE {s['rmse']:.5f} (all INT8: {s['steps'][0]['rmse']:.5f}).",
+    ])
+
+
+def rmse(root: Path) -> str:
+    e = _json(root, "metrics/edge_eval.json")
+    label = e["label"]
+    lines = [
+        f"**Table 5.4: RMSE of the action means against the fp32 host means** (`metrics/edge_eval.json`, {label} edge)",
+        "",
+        f"| | thesis (Pi 4) | ours ({label}) | per episode | frames |",
+        "|---|---|---|---|---|",
+    ]
+    for p in ("fp16", "int8"):
+        r = e["precisions"][p]
+        per = r["rmse_per_episode"]
+        lines.append(f"| {p.upper()} | {THESIS['rmse'][p]} | {r['rmse_mean']:.5f} | {min(per):.5f}–{max(per):.5f} | "
+                     f"{r['frames']:,} |")
+    return "\n".join(lines)
+
+
+def _band(ms: dict[str, float], digits: int = 1) -> str:
+    return f"{ms['optimistic']:.{digits}f}–{ms['pessimistic']:.{digits}f} ms"
+
+
+def inference(root: Path) -> str:
+    e = _json(root, "metrics/edge_eval.json")
+    c = _json(root, "metrics/edge_count.json")
+    label = e["label"]
+    lines = [
+        "**Table 5.5: encoder + actor inference per frame** (`metrics/edge_count.json`, `metrics/edge_eval.json`). "
+        "Estimated Pi 4 = guest arm64 instructions counted under qemu (exact, the host's load cannot move them) × "
+        f"a cycles-per-instruction band / {c['clock_ghz']} GHz, calibrated as `{c['calibration']}` and "
+        f"docs/pi4-cost-model.md explain; {label} = wall time of qemu-user arm64 Cortex-A72 on this x86 host, "
+        "informational (it moves with the host's load and inflates float work).",
+        "",
+        f"| | thesis | ours, estimated Pi 4 | ours, guest instructions (encoder + actor) | ours, {label} (informational) | ours, host |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p in PRECISIONS:
+        r, k = e["precisions"][p], c["precisions"][p]
+        lines.append(f"| {p.upper()} | {THESIS['inference'][p]} | {_band(k['pi4_ms'])} | "
+                     f"{k['encoder']['median'] / 1e6:.3f} M + {k['actor']['median'] / 1e6:.3f} M "
+                     f"(spread {100 * k['spread']:.2f} %) | {r['edge_ms_per_frame']['median']:.1f} ms | "
+                     f"{r['host_ms_per_frame']['median']:.2f} ms |")
+    return "\n".join(lines)
+
+
+def host_table(root: Path) -> str:
+    g = _json(root, "metrics/generate_dataset.json")
+    m = g["mean"]
+    n = len(g["episodes"])
+    lines = [
+        f"**Table 5.6: fp32 agent, {n} evaluation episodes, σ = 0.2 (host)** (`metrics/generate_dataset.json`)",
+        "",
+        "| | thesis (GPU) | ours (host CPU) |",
+        "|---|---|---|",
+        f"| distance | {THESIS['host']['distance']} | {m['distance_m']:.1f} m avg, {g['completed']} of {n} reached the end |",
+        f"| collisions | – | {g['collisions']} |",
+        f"| reward | {THESIS['host']['reward']} | {m['reward']:.1f} (per 0.2 s step in [0, 1]: not the thesis's scale) |",
+        f"| latency per action | {THESIS['host']['latency']} | {m['inference_ms']:.2f} ms (encoder + actor, onnxruntime fp32) |",
+        f"| speed | {THESIS['host']['speed']} | {m['speed_kmh']:.1f} km/h |",
+        f"| mean lane offset | – | {m['mean_abs_offset_m']:.3f} m |",
+    ]
+    return "\n".join(lines)
+
+
+def _pil_loop(root: Path) -> tuple[dict, dict, dict[str, float], int]:
+    """The PIL metrics, the driven precision's counts, its estimated Pi 4 step band (compute + measured
+    communication) and the episodes that reached the end."""
+    from edgedrive.pi.pi4_estimate import loop_band
+
+    p = _json(root, "metrics/pil.json")
+    c = _json(root, "metrics/edge_count.json")["precisions"][p["precision"]]
+    step = loop_band(c["pi4_ms"], p["latency"]["comm_ms_median"])
+    return p, c, step, sum(int(e["completed"]) for e in p["episodes"])
+
+
+def pil_table(root: Path) -> str:
+    p, c, step, completed = _pil_loop(root)
+    m, lat = p["mean"], p["latency"]
+    n = len(p["episodes"])
+    label = "emulated" if p["emulated"] else p["runtime"]
+    lines = [
+        f"**Table 5.7: {p['precision'].upper()} agent in the PIL loop, {p['mode']}, {n} episodes** (`metrics/pil.json`, "
+        f"`metrics/edge_count.json`; edge = {label})",
+        "",
+        f"| | thesis (Pi 4) | ours ({label} edge) |",
+        "|---|---|---|",
+        f"| distance | {THESIS['pil']['distance']} | {m['distance_m']:.1f} m ({100 * p['distance_ratio']:.2f} % of host); "
+        f"{completed} of {n} reached the end |",
+        f"| reward | {THESIS['pil']['reward']} | {m['reward']:.1f} ({100 * p['reward_ratio']:.2f} % of host) |",
+        f"| loop latency per step, estimated Pi 4 | {THESIS['pil']['loop']} | {_band(step)}: estimated Pi 4 compute "
+        f"{_band(c['pi4_ms'])} + measured communication {lat['comm_ms_median']:.2f} ms |",
+        f"| loop latency per step, {label} (informational) | – | {lat['loop_ms_median']:.1f} ms median (edge compute "
+        f"{lat['edge_compute_ms_median']:.1f} ms {label}) |",
+        f"| communication per step | {THESIS['pil']['comm']} | {lat['comm_ms_median']:.2f} ms median (round trip − edge compute) |",
+        f"| speed | {THESIS['pil']['speed']} | {m['speed_kmh']:.1f} km/h |",
+    ]
+    return "\n".join(lines)
+
+
+def gate(root: Path) -> str:
+    g = _json(root, "metrics/gate.json")
+    verdict = "**every gate passes**" if g["passed"] else "**a gate FAILS**"
+    return "\n".join([f"**Gates** (`metrics/gate.json`, `reports/gate.md`): {verdict}.", "", _text(root, "reports/gate.md")])
+
+
+def realtime(root: Path) -> str:
+    return "\n".join(["**Real-time PIL** (`reports/pil_realtime.md`)", "", _text(root, "reports/pil_realtime.md")])
+
+
+def stale_inputs(root: Path, lock: str, stage: str) -> list[str]:
+    """The file dependencies of ``stage`` in the DVC lock file ``lock`` whose md5 is not that of the file
+    under ``root`` now (or that are missing): what DVC would call changed. Directories are skipped."""
+    entry = (yaml.safe_load((root / lock).read_text()) or {}).get("stages", {}).get(stage)
+    if entry is None:
+        return [f"{lock} has no stage {stage}"]
+    stale = []
+    for dep in entry.get("deps", []):
+        if str(dep.get("md5", "")).endswith(".dir"):
+            continue
+        path = root / dep["path"]
+        if not path.is_file() or hashlib.md5(path.read_bytes()).hexdigest() != dep.get("md5"):
+            stale.append(dep["path"])
+    return stale
+
+
+def seeds(root: Path) -> str:
+    head = "**Three training seeds** (`dvc repro seeds/dvc.yaml`; `reports/seeds.md`, `metrics/seeds.json`)"
+    stale = stale_inputs(root, "seeds/dvc.lock", "seeds_table")
+    if stale:
+        return "\n".join([head, "", "Not run on the models above: the committed seed table was made from other "
+                           f"results of the main pipeline ({', '.join(f'`{p}`' for p in stale)} changed since), "
+                           "so it is not shown here; `dvc repro seeds/dvc.yaml` makes it. Earlier tables are in "
+                           "`docs/`."])
+    return "\n".join([head, "", _text(root, "reports/seeds.md")])
+
+
+def summary(root: Path) -> str:
+    """One table: the thesis's headline figures beside ours, each row naming the file it comes from."""
+    q, e, c = (_json(root, f"metrics/{n}.json") for n in ("quantize", "edge_eval", "edge_count"))
+    g, gate_ = (_json(root, f"metrics/{n}.json") for n in ("generate_dataset", "gate"))
+    p, _, step, completed = _pil_loop(root)
+    size, n_host, n_pil = q["size_bytes"], len(g["episodes"]), len(p["episodes"])
+    pil_precision = p["precision"]
+    rows = [
+        ("encoder size, fp32 → INT8", f"{THESIS['size']['encoder'][0]} → {THESIS['size']['encoder'][2]}",
+         f"{_mb(size['fp32']['encoder'])} → {_mb(size['int8']['encoder'])}", "metrics/quantize.json"),
+        *((f"{x.upper()} action RMSE vs fp32", THESIS["rmse"][x], f"{e['precisions'][x]['rmse_mean']:.5f} ({e['label']} edge)",
+           "metrics/edge_eval.json") for x in ("fp16", "int8")),
+        *((f"{x.upper()} inference per frame", THESIS["inference"][x], f"{_band(c['precisions'][x]['pi4_ms'])} estimated Pi 4",
+           "metrics/edge_count.json") for x in ("fp16", "int8")),
+        (f"fp32 agent on the host, {n_host} episodes", THESIS["host"]["distance"],
+         f"{g['mean']['distance_m']:.1f} m avg, {g['completed']} of {n_host} reached the end", "metrics/generate_dataset.json"),
+        (f"{pil_precision.upper()} agent in the PIL loop, {n_pil} episodes", THESIS["pil"]["distance"],
+         f"{p['mean']['distance_m']:.1f} m ({100 * p['distance_ratio']:.1f} % of host), {completed} of {n_pil} reached the end",
+         "metrics/pil.json"),
+        ("PIL loop latency per step", THESIS["pil"]["loop"],
+         f"{_band(step)} estimated Pi 4 (compute + measured communication)", "metrics/pil.json, metrics/edge_count.json"),
+        ("gates", "–", "every gate passes" if gate_["passed"] else "a gate FAILS", "metrics/gate.json"),
+    ]
+    lines = ["| | thesis | ours | from |", "|---|---|---|---|"]
+    lines += [f"| {what} | {thesis} | {ours} | `{src}` |" for what, thesis, ours, src in rows]
+    return "\n".join(lines)
+
+
+LABELS = ("Host = x86_64 onnxruntime, 1 thread. **Emulated** = qemu-user arm64 Cortex-A72 on an x86 host: not a "
+          "Raspberry Pi, and fp32 runs through software float there, so emulated fp32 looks far slower against INT8 "
+          "than it is on a Pi; no gate reads it. **Estimated Pi 4** = guest instructions counted under qemu × the CPI "
+          "band of `docs/pi4-cost-model.md`: an estimate, not a Pi measurement.")
+
+REPORT_SECTIONS = (training, sizes, int8_search, host_table, pil_table, rmse, inference, realtime, gate)
+
+
+def report(root: Path) -> str:
+    """``reports/results.md``: the summary, then every table behind it, from ``metrics/`` and ``reports/``."""
+    return "\n\n".join([
+        "# Results of the default pipeline",
+        f"Rendered by the `report` stage (`python -m edgedrive.evaluate.results --report`) from `metrics/` and `reports/`; "
+        f"do not edit. {LABELS}",
+        "## Against the thesis", SUMMARY_BEGIN, summary(root), SUMMARY_END,
+        "## Every table", *(section(root) for section in REPORT_SECTIONS),
+    ]) + "\n"
+
+
+def quoted_summary(report_text: str) -> str:
+    """The summary table a results report holds; ValueError when its markers are missing."""
+    start, end = report_text.find(SUMMARY_BEGIN), report_text.find(SUMMARY_END)
+    if start < 0 or end < start:
+        raise ValueError(f"{REPORT} has no summary markers: run python -m edgedrive.evaluate.results --report")
+    return report_text[start + len(SUMMARY_BEGIN) : end].strip()
+
+
+def render(root: Path) -> str:
+    """The README's block (markers included): the summary quoted from ``reports/results.md``, the
+    reproducible outputs' hashes and the seed study's status."""
+    quote = quoted_summary(_text(root, REPORT))
+    head = (f"**Against the thesis** (quoted from [`{REPORT}`]({REPORT}), where every table behind it is; "
+            f"{LABELS})")
+    return "\n\n".join([BEGIN, head, quote, outputs(root), seeds(root), END])
+
+
+def readme_block(readme: str) -> str:
+    """The README's results block, markers included; ValueError when the markers are missing."""
+    start, end = readme.find(BEGIN), readme.find(END)
+    if start < 0 or end < start:
+        raise ValueError("README.md has no results markers")
+    return readme[start : end + len(END)]
+
+
+def write_report(root: Path) -> Path:
+    """Render ``reports/results.md`` under ``root`` and write it atomically; its path."""
+    from edgedrive.core import atomic
+
+    path = root / REPORT
+    atomic.write_text(path, report(root))
+    return path
+
+
+def report_stage(cfg) -> None:
+    """DVC stage ``report``: ``reports/results.md`` from the stages' metrics, logged to its MLflow run."""
+    from edgedrive.core import tracking
+    from edgedrive.core.stage import StageError
+
+    if Path(cfg.paths.reports) / "results.md" != Path(REPORT):
+        raise StageError(f"the results report reads the default layout (metrics/, reports/); paths.reports is {cfg.paths.reports}")
+    with tracking.stage_run("report", cfg):
+        import mlflow
+
+        mlflow.log_artifact(str(write_report(Path("."))))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("."))
+    action = parser.add_mutually_exclusive_group()
+    action.add_argument("--report", action="store_true", help=f"write {REPORT} (the report stage)")
+    action.add_argument("--write", action="store_true", help="replace the README's results block")
+    action.add_argument("--check", action="store_true", help=f"exit 1 if {REPORT} or the README's block is stale")
+    args = parser.parse_args(argv)
+    root = args.root
+    if args.report:
+        write_report(root)
+        return 0
+    readme_path = root / "README.md"
+    if args.write:
+        text = readme_path.read_text()
+        readme_path.write_text(text.replace(readme_block(text), render(root)))
+    elif args.check:
+        if not (root / REPORT).is_file() or (root / REPORT).read_text() != report(root):
+            print(f"{REPORT} is not what metrics/ and reports/ render: run dvc repro (the report stage)", file=sys.stderr)
+            return 1
+        if readme_block(readme_path.read_text()) != render(root):
+            print(f"README.md's results are not what {REPORT} and dvc.lock render: run python -m edgedrive.evaluate.results --write",
+                  file=sys.stderr)
+            return 1
+    else:
+        print(report(root))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Studies over several pipeline runs (the seed study)."""

@@ -1,0 +1,1 @@
+"""The training half: collecting frames, the VAE, the PPO agent and its training loop."""
