@@ -20,7 +20,7 @@ import yaml
 from edgedrive.pi import containers
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.pi.emulator import GUEST_EDGE, PI4_CPUINFO, Bind
+from edgedrive.pi.rootfs import GUEST_EDGE, PI4_CPUINFO, Bind
 
 ROOT = Path(__file__).resolve().parents[1]
 

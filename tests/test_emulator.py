@@ -8,6 +8,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 import sys
 import tomllib
 from pathlib import Path
@@ -17,10 +18,11 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper, save_model
 
-from edgedrive.pi import emulator
+from edgedrive.pi import rootfs, runtimes
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import EdgeConfig, from_dict
-from edgedrive.pi.emulator import EmulatedPi, EmulatorError
+from edgedrive.pi.emulator import EmulatedPi
+from edgedrive.pi.rootfs import EmulatorError
 
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "src"
@@ -66,17 +68,17 @@ def test_edge_pins_equal_pyproject_pins():
 def test_recipe_hash_follows_requirements_and_suite(tmp_path, edge_cfg):
     copy = tmp_path / "edge-requirements.txt"
     copy.write_text(REQUIREMENTS.read_text())
-    base = emulator.recipe_hash(edge_cfg, copy)
+    base = rootfs.recipe_hash(edge_cfg, copy)
     assert re.fullmatch(r"[0-9a-f]{64}", base)
-    assert emulator.recipe_hash(edge_cfg, copy) == base  # deterministic
-    assert emulator.recipe_hash(edge_cfg, REQUIREMENTS) == base  # content, not path
+    assert rootfs.recipe_hash(edge_cfg, copy) == base  # deterministic
+    assert rootfs.recipe_hash(edge_cfg, REQUIREMENTS) == base  # content, not path
     copy.write_text(REQUIREMENTS.read_text().replace("numpy==", "numpy==0.0.0+"))
-    assert emulator.recipe_hash(edge_cfg, copy) != base
+    assert rootfs.recipe_hash(edge_cfg, copy) != base
     copy.write_text(REQUIREMENTS.read_text())
     other_suite = dataclasses.replace(edge_cfg, debian_suite="trixie")
-    assert emulator.recipe_hash(other_suite, copy) != base
+    assert rootfs.recipe_hash(other_suite, copy) != base
     # The CPU model is a runtime setting, not part of the root filesystem.
-    assert emulator.recipe_hash(dataclasses.replace(edge_cfg, qemu_cpu="max"), copy) == base
+    assert rootfs.recipe_hash(dataclasses.replace(edge_cfg, qemu_cpu="max"), copy) == base
 
 
 def test_cache_dir_is_outside_the_repo_and_keyed_by_hash(tmp_path, edge_cfg, monkeypatch):
@@ -115,22 +117,22 @@ def test_half_built_rootfs_is_not_used(tmp_path, edge_cfg):
 
 def test_binfmt_missing_is_a_clear_error(tmp_path):
     with pytest.raises(EmulatorError, match=r"binfmt_misc is not mounted.*mount -t binfmt_misc"):
-        emulator.check_binfmt(tmp_path / "no-binfmt")
+        rootfs.check_binfmt(tmp_path / "no-binfmt")
     fake = tmp_path / "binfmt_misc"
     fake.mkdir()
     (fake / "status").write_text("enabled\n")
     with pytest.raises(EmulatorError, match=r"qemu-aarch64 is not registered.*update-binfmts --enable qemu-aarch64"):
-        emulator.check_binfmt(fake)
+        rootfs.check_binfmt(fake)
     (fake / "qemu-aarch64").write_text("disabled\ninterpreter /usr/libexec/qemu-binfmt/aarch64-binfmt-P\n"
                                        "flags: PF\n")
     with pytest.raises(EmulatorError, match=r"disabled.*update-binfmts --enable qemu-aarch64"):
-        emulator.check_binfmt(fake)
+        rootfs.check_binfmt(fake)
     (fake / "qemu-aarch64").write_text("enabled\ninterpreter /usr/bin/qemu-aarch64\nflags: P\n")
     with pytest.raises(EmulatorError, match=r"without the F \(fix-binary\) flag"):
-        emulator.check_binfmt(fake)
+        rootfs.check_binfmt(fake)
     (fake / "qemu-aarch64").write_text("enabled\ninterpreter /usr/libexec/qemu-binfmt/aarch64-binfmt-P\n"
                                        "flags: PF\noffset 0\n")
-    emulator.check_binfmt(fake)  # a usable registration passes
+    rootfs.check_binfmt(fake)  # a usable registration passes
 
 
 def test_unusable_binfmt_falls_back_to_proot_or_says_what_is_missing(tmp_path, edge_cfg):
@@ -147,31 +149,80 @@ def test_unusable_binfmt_falls_back_to_proot_or_says_what_is_missing(tmp_path, e
         remote.runtime
 
 
+def _usable_binfmt(tmp_path: Path) -> Path:
+    fake = tmp_path / "binfmt_misc"
+    fake.mkdir()
+    (fake / "status").write_text("enabled\n")
+    (fake / "qemu-aarch64").write_text("enabled\ninterpreter /usr/libexec/qemu-binfmt/aarch64-binfmt-P\n"
+                                       "flags: PF\n")
+    return fake
+
+
+def test_each_runtime_name_gives_its_class(tmp_path, edge_cfg):
+    cache = rootfs.RootfsCache(edge_cfg, tmp_path)
+    binfmt = _usable_binfmt(tmp_path)
+
+    def make(name: str, **kwargs) -> runtimes.Runtime:
+        return runtimes.make_runtime(dataclasses.replace(edge_cfg, runtime=name), SRC, cache, binfmt_dir=binfmt,
+                                     **kwargs)
+
+    host = make("host")
+    assert type(host) is runtimes.HostRuntime and (host.name, host.emulated, host.label) == ("host", False, "host")
+    if rootfs.find_proot_tools() is not None:
+        proot = make("proot")
+        assert type(proot) is runtimes.ProotRuntime and (proot.emulated, proot.label) == (True, "emulated")
+        assert proot.tools == rootfs.find_proot_tools() and proot.cache is cache
+    with pytest.raises(EmulatorError, match=r"edge.runtime=proot needs proot and qemu-aarch64-static"):
+        make("proot", proot_bin="no-such-proot")
+    if os.geteuid() == 0:
+        assert type(make("rootfs")) is runtimes.RootfsRuntime
+    if shutil.which(edge_cfg.container_engine):
+        assert type(make("container")) is runtimes.ContainerRuntime
+    with pytest.raises(EmulatorError, match=r"edge.runtime=container: unknown container engine 'lxc'"):
+        runtimes.make_runtime(dataclasses.replace(edge_cfg, runtime="container", container_engine="lxc"), SRC,
+                              cache, binfmt_dir=binfmt)
+    with pytest.raises(EmulatorError, match=r"^edge.runtime is remote \(a real Pi at edge.host\): there is nothing"):
+        make("remote")
+    with pytest.raises(EmulatorError, match=r"^unknown edge.runtime 'qemu': one of rootfs, proot, host, container or "
+                                            r"remote$"):
+        make("qemu")
+    assert runtimes.RUNTIMES == ("rootfs", "proot", "host", "container")
+
+
+def test_which_runtimes_are_emulated():
+    assert {name: runtimes.is_emulated(name) for name in (*runtimes.RUNTIMES, "remote")} == {
+        "rootfs": True, "proot": True, "container": True, "host": False, "remote": False}
+    assert {name: runtimes.timing_label(name) for name in (*runtimes.RUNTIMES, "remote")} == {
+        "rootfs": "emulated", "proot": "emulated", "container": "emulated", "host": "host", "remote": "pi"}
+    with pytest.raises(EmulatorError, match="unknown edge.runtime 'qemu'"):
+        runtimes.is_emulated("qemu")
+
+
 def test_debian_mirror_from_apt_sources(tmp_path):
     apt = tmp_path / "apt"
     (apt / "sources.list.d").mkdir(parents=True)
-    assert emulator.debian_mirror("bookworm", apt) == (None, None)
+    assert rootfs.debian_mirror("bookworm", apt) == (None, None)
     (apt / "sources.list").write_text("# a comment\ndeb-src http://src.example/debian bookworm main\n"
                                       "deb [arch=amd64 signed-by=/k.gpg] http://one.example/debian bookworm main\n")
-    assert emulator.debian_mirror("bookworm", apt) == ("http://one.example/debian", None)
+    assert rootfs.debian_mirror("bookworm", apt) == ("http://one.example/debian", None)
     (apt / "sources.list.d" / "debian.sources").write_text(
         "Types: deb\n# a comment\nURIs: http://mirror.example/debian-security\nSuites: bookworm-security\n"
         "Components: main\n\n"
         "Types: deb deb-src\nURIs: http://mirror.example/debian\nSuites: bookworm bookworm-updates\n"
         "Components: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n")
-    assert emulator.debian_mirror("bookworm", apt) == (
+    assert rootfs.debian_mirror("bookworm", apt) == (
         "http://mirror.example/debian", "/usr/share/keyrings/debian-archive-keyring.gpg")
-    assert emulator.debian_mirror("trixie", apt) == (None, None)
+    assert rootfs.debian_mirror("trixie", apt) == (None, None)
 
 
 def test_binds_are_read_only_unless_marked_rw(tmp_path):
     (tmp_path / "m").mkdir()
-    binds = emulator.parse_binds({tmp_path / "m": "/models", tmp_path: "/out:rw"})
-    assert binds == [emulator.Bind(tmp_path / "m", "/models", False), emulator.Bind(tmp_path, "/out", True)]
+    binds = rootfs.parse_binds({tmp_path / "m": "/models", tmp_path: "/out:rw"})
+    assert binds == [rootfs.Bind(tmp_path / "m", "/models", False), rootfs.Bind(tmp_path, "/out", True)]
     with pytest.raises(ValueError, match="absolute"):
-        emulator.parse_binds({tmp_path: "models"})
+        rootfs.parse_binds({tmp_path: "models"})
     with pytest.raises(FileNotFoundError):
-        emulator.parse_binds({tmp_path / "missing": "/x"})
+        rootfs.parse_binds({tmp_path / "missing": "/x"})
 
 
 def test_host_runtime_runs_the_host_python_on_the_repo_src(tmp_path, edge_cfg):
@@ -220,7 +271,7 @@ def test_inside_is_a_pi4_with_the_pinned_edge_stack(pi, edge_cfg):
     pins = _pins(REQUIREMENTS.read_text())
     assert (info["numpy"], info["onnxruntime"]) == (pins["numpy"], pins["onnxruntime"])
     assert info["hello"] == [7, "hi"]
-    assert info["protocol_file"] == f"{emulator.GUEST_EDGE}/protocol.py"  # the checkout's, bind-mounted
+    assert info["protocol_file"] == f"{rootfs.GUEST_EDGE}/protocol.py"  # the checkout's, bind-mounted
     assert info["torch"] is False
     assert info["qemu_cpu"] == edge_cfg.qemu_cpu
     assert "Error in cpuinfo" not in proc.stderr and "warning" not in proc.stderr.lower(), proc.stderr
@@ -312,14 +363,14 @@ def test_killed_process_leaves_no_mounts_on_the_host(pi):
 def test_stamp_round_trip_and_apt_caches_dropped(tmp_path):
     """write_stamp / read_stamp agree on the recipe; drop_apt_caches removes downloads and lists, not
     apt's lock files or its directories."""
-    for junk in emulator.APT_CACHES:
+    for junk in rootfs.APT_CACHES:
         (tmp_path / junk / "partial").mkdir(parents=True)
         for name in ("lock", "some_1.0_arm64.deb"):
             (tmp_path / junk / name).write_text("x")
-    emulator.drop_apt_caches(tmp_path)
-    for junk in emulator.APT_CACHES:
+    rootfs.drop_apt_caches(tmp_path)
+    for junk in rootfs.APT_CACHES:
         assert sorted(p.name for p in (tmp_path / junk).iterdir()) == ["lock", "partial"]
-    assert emulator.read_stamp(tmp_path) is None  # no stamp: half-built
-    emulator.write_stamp(tmp_path, {"recipe_hash": "ab" * 32, "build_s": 1.5})
-    assert emulator.read_stamp(tmp_path, "ab" * 32) == {"recipe_hash": "ab" * 32, "build_s": 1.5}
-    assert emulator.read_stamp(tmp_path, "cd" * 32) is None  # another recipe's
+    assert rootfs.read_stamp(tmp_path) is None  # no stamp: half-built
+    rootfs.write_stamp(tmp_path, {"recipe_hash": "ab" * 32, "build_s": 1.5})
+    assert rootfs.read_stamp(tmp_path, "ab" * 32) == {"recipe_hash": "ab" * 32, "build_s": 1.5}
+    assert rootfs.read_stamp(tmp_path, "cd" * 32) is None  # another recipe's

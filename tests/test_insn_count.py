@@ -13,7 +13,7 @@ import pytest
 from edgedrive.pi import insn_count
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.pi.emulator import GUEST_PYTHON
+from edgedrive.pi.rootfs import GUEST_PYTHON
 from edgedrive.pi.insn_count import CountError, Counts, marker, parse_counts
 from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
@@ -142,7 +142,7 @@ def test_counts_the_edge_models_per_frame(counter, tmp_path):
     actor = save(actor_graph(rng), tmp_path / "actor.onnx")["path"]
     np.savez(tmp_path / "in.npz", pixels=rng.integers(0, 256, (3, 80, 160, 3), dtype=np.uint8),
              nav=rng.normal(size=(3, 5)).astype(np.float32))
-    guest = [GUEST_PYTHON, str(SRC / "edgedrive" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"), "4"]
+    guest = [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"), "4"]
     runs = [insn_count.count(prefix, rootfs, plugin, guest, GUEST_ENV) for _ in range(2)]
     for run in runs:
         assert len(run.regions[0]) == 4 and len(run.regions[1]) == 4

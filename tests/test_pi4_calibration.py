@@ -14,7 +14,7 @@ from edgedrive.pi import insn_count
 from edgedrive.pi import pi4_calibration as pc
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.pi.emulator import GUEST_PYTHON
+from edgedrive.pi.rootfs import GUEST_PYTHON
 from edgedrive.pi.pi4_calibration import Block, CalibrationError, McaSummary, PricedBlock, Profile
 from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
@@ -205,7 +205,7 @@ def tiny_profiles(tmp_path_factory):
     actor = save(actor_graph(rng), work / "actor.onnx")["path"]
     np.savez(work / "in.npz", pixels=rng.integers(0, 256, (3, 80, 160, 3), dtype=np.uint8),
              nav=rng.normal(size=(3, 5)).astype(np.float32))
-    argv = [GUEST_PYTHON, str(SRC / "edgedrive" / "insn_guest.py"), encoder, actor, str(work / "in.npz"), "4"]
+    argv = [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(work / "in.npz"), "4"]
     env = insn_count.guest_env(SRC)
     profiles = {tag: pc.run_profile(counter, plugin, argv, env, tag) for tag in (0, 1)}
     counts = insn_count.count(counter.prefix, counter.rootfs, counter.plugin, argv, env)

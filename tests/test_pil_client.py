@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from edgedrive.deploy import bundle
-from edgedrive.pi import containers, emulator
+from edgedrive.pi import containers, emulator, rootfs
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import flatten, from_dict
 from edgedrive.edge import auth
@@ -562,7 +562,7 @@ def test_the_node_sees_a_private_read_only_copy_of_the_key(tmp_path, monkeypatch
     assert started["modes"][str(copy_host)] == (0o600 if runtime == "container" else 0o700)
     if runtime == "container":  # the file itself, handed to the image's user (uid 10001)
         assert guest == f"{GUEST_KEYS}/pil.key:secret"
-        bind = emulator.parse_binds({copy_host: guest})
+        bind = rootfs.parse_binds({copy_host: guest})
         podman = containers.run_command(_edge_cfg(container_engine="podman"), "img", argv, bind)
         assert f"{copy_host}:{GUEST_KEYS}/pil.key:ro,U" in podman
         docker = containers.run_command(_edge_cfg(container_engine="docker"), "img", argv, bind)

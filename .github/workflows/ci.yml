@@ -26,7 +26,7 @@ jobs:
         with:
           # the virtual environment and the emulated Pi's root filesystem, keyed by their recipes
           path: ${{ env.EDGEDRIVE_CACHE }}
-          key: edgedrive-${{ runner.os }}-${{ hashFiles('pyproject.toml', 'scripts/dev', 'docker/edge-requirements.txt', 'src/edgedrive/pi/emulator.py') }}
+          key: edgedrive-${{ runner.os }}-${{ hashFiles('pyproject.toml', 'scripts/dev', 'docker/edge-requirements.txt', 'src/edgedrive/pi/rootfs.py') }}
       - name: Tests (the README's test command, the same as .ci/run)
         # as root: podman (rootful), PostgreSQL under its own user and the emulated Pi's chroot. sudo's
         # secure_path would drop setup-python's interpreter, so PATH is passed explicitly.

@@ -32,6 +32,7 @@ from edgedrive.core.config import Config, load
 from edgedrive.evaluate.pil import EdgeNode, client_for
 from edgedrive.train.shards import load_frames
 from edgedrive.core.stats import median_spread
+from edgedrive.core.sampling import evenly_spaced
 from edgedrive.core.source import SRC_DIR
 
 TARGET_PROTOCOL_MS = 1.0
@@ -80,11 +81,12 @@ def protocol_overhead(cfg: Config, steps: int, block: int = 50) -> dict[str, flo
 def bundle_latencies(cfg: Config, pixels: np.ndarray, nav: np.ndarray, frames: int) -> dict[str, float]:
     """Per precision: median ms per frame (3 timed passes over ``frames`` of collect's frames, evenly
     spread) emulated and on the host."""
-    from edgedrive.evaluate.edge_eval import run_batch, runtime_label
+    from edgedrive.evaluate.edge_eval import run_batch
+    from edgedrive.pi.runtimes import timing_label
 
-    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    pick = evenly_spaced(len(pixels), frames)
     out: dict[str, float] = {}
-    label = runtime_label(cfg.edge)
+    label = timing_label(cfg.edge.runtime)
     with tempfile.TemporaryDirectory(prefix="bench-edge-") as tmp:
         work = Path(tmp)
         np.savez(work / "in.npz", pixels=pixels[pick], nav=nav[pick], episode=np.zeros(frames, np.int32))

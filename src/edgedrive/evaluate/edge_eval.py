@@ -18,10 +18,11 @@ from edgedrive.core import atomic, tracking
 from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, EdgeConfig
 from edgedrive.deploy.dataset import load_dataset
-from edgedrive.deploy.export import evenly_spaced
+from edgedrive.core.sampling import evenly_spaced
 from edgedrive.core.stage import StageError
 from edgedrive.core.stats import median_spread, rmse_vs_reference
 from edgedrive.core.source import SRC_DIR
+from edgedrive.pi.runtimes import timing_label
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +35,6 @@ that the timed passes use anyway. Its full pass cost 5.7 of the stage's 14 minut
 (4,123 frames at 82 ms) and measured nothing those frames do not."""
 REPO_SRC = SRC_DIR
 
-
-def runtime_label(edge: EdgeConfig) -> str:
-    """How a runtime's timings are labelled: every qemu runtime (rootfs, proot, the arm64 container) is
-    ``emulated``; ``pi`` is a real Pi."""
-    return {"rootfs": "emulated", "proot": "emulated", "container": "emulated", "host": "host", "remote": "pi"}[
-        edge.runtime
-    ]
 
 
 def run_batch(
@@ -94,7 +88,7 @@ def evaluate(cfg: Config) -> dict:
     nav = np.concatenate([e["nav"] for e in episodes])
     reference = np.concatenate([e["mean"] for e in episodes])  # fp32 on the host, as driven
     episode = np.concatenate([np.full(len(e["nav"]), i, np.int32) for i, e in enumerate(episodes)])
-    label = runtime_label(cfg.edge)
+    label = timing_label(cfg.edge.runtime)
     host_edge = dataclasses.replace(cfg.edge, runtime="host")
     report: dict = {"label": label, "runtime": cfg.edge.runtime, "frames": int(len(nav)), "precisions": {}}
     with tempfile.TemporaryDirectory(prefix="edge-eval-") as tmp:

@@ -41,6 +41,7 @@ from edgedrive.core.config import Config, EdgeConfig
 from edgedrive.edge import auth, protocol
 from edgedrive.core.stage import StageError
 from edgedrive.core.source import SRC_DIR
+from edgedrive.pi.runtimes import is_emulated
 
 log = logging.getLogger(__name__)
 
@@ -312,7 +313,7 @@ class EdgeClient:
 # ---- the key -------------------------------------------------------------------------------------
 def default_key_file() -> Path:
     """The pipeline's own key: ``${EDGEDRIVE_CACHE:-~/.cache/edgedrive}/keys/pil.key``."""
-    from edgedrive.pi.emulator import cache_root
+    from edgedrive.pi.rootfs import cache_root
 
     return cache_root() / "keys" / KEY_NAME
 
@@ -706,7 +707,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
         "mode": p.mode,
         "precision": p.precision,
         "runtime": cfg.edge.runtime,
-        "emulated": cfg.edge.runtime in ("rootfs", "proot", "container"),
+        "emulated": is_emulated(cfg.edge.runtime),
         "authenticated": client.session is not None,
         "edge": {k: client.info.get(k) for k in ("machine", "protocol_version", "auth", "key_id")},
         "episodes": rows,

@@ -10,7 +10,7 @@ detection segfaults under qemu-user on the host's x86 one).
 No registry is reachable on our build machines, so each Dockerfile takes its base as the build
 argument ``BASE_IMAGE`` (default: the public python slim image). The local bases are made from root
 filesystems we build ourselves and import (``podman import --arch``):
-  arm64  the emulated Pi's root filesystem (:mod:`edgedrive.pi.emulator`) without its venv and edge code;
+  arm64  the emulated Pi's root filesystem (:mod:`edgedrive.pi.rootfs`) without its venv and edge code;
   amd64  a debootstrap of the same Debian suite with python3, pip, venv, git and CA certificates;
 each finished by ``docker/local-base.Dockerfile`` into what the Dockerfiles expect of python slim:
 ``python`` and ``pip`` on PATH, pip allowed to install into the system Python.
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import configparser
-import dataclasses
 import hashlib
 import io
 import json
@@ -46,17 +45,20 @@ from typing import Any
 from edgedrive.core import atomic
 from edgedrive.core.config import EdgeConfig
 from edgedrive.core.source import REPO_DIR
-from edgedrive.pi.emulator import (
+from edgedrive.pi.rootfs import (
     GUEST_EDGE,
     PI4_CPUINFO,
     Bind,
-    EmulatedPi,
     EmulatorError,
-    _run_step,
+    RootfsCache,
     cache_root,
     debian_mirror,
     drop_apt_caches,
+    find_proot_tools,
+    load_edge_config,
     read_stamp,
+    rootfs_or_proot,
+    run_step,
     write_stamp,
 )
 
@@ -129,10 +131,10 @@ def image_size(engine: str, tag: str) -> int:
 
 
 def _stream(what: str, cmd: list[str]) -> float:
-    """Run a build step with the emulator's step runner (its output on our stderr); seconds it took."""
+    """Run a build step with the root filesystem's step runner (its output on our stderr); seconds it took."""
     t0 = time.monotonic()
     try:
-        _run_step(what, cmd)
+        run_step(what, cmd)
     except EmulatorError as exc:
         raise ContainerError(str(exc)) from None
     return time.monotonic() - t0
@@ -279,8 +281,9 @@ def import_rootfs(engine: str, rootfs: Path, arch: str, tag: str, exclude: Seque
 def local_base(cfg: EdgeConfig, engine: str, arch: str) -> str:
     """The tag of a python-slim-like local base for ``arch`` (built when missing)."""
     if arch == "arm64":
-        pi = EmulatedPi(dataclasses.replace(cfg, runtime="rootfs"), REPO / "src")
-        rootfs, exclude, recipe = pi.ensure(), ARM64_EXCLUDE, pi.recipe_hash
+        cache = RootfsCache(cfg)
+        runtime = rootfs_or_proot()  # as edge.runtime=rootfs would: proot when binfmt_misc is unusable
+        rootfs, exclude, recipe = cache.ensure(runtime, find_proot_tools()), ARM64_EXCLUDE, cache.recipe_hash
     elif arch == "amd64":
         rootfs = amd64_rootfs(cfg)
         exclude, recipe = ("./.complete",), rootfs.name
@@ -401,9 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--engine", choices=ENGINES, help="override edge.container_engine")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[containers] %(levelname)s %(message)s")
-    from edgedrive.pi.emulator import _load_edge_config
-
-    cfg = _load_edge_config(args.params)
+    cfg = load_edge_config(args.params)
     engine = args.engine or cfg.container_engine
     try:
         out: dict[str, Any] = {"engine": engine}

@@ -177,7 +177,8 @@ class Counter(NamedTuple):
 def setup_counter(edge_cfg: EdgeConfig, src: Path, cache: Path | None = None) -> Counter:
     """The emulated Pi's root filesystem (built if missing), its prefix and the plugin, cached in
     ``cache`` (default: the emulator's cache)."""
-    from edgedrive.pi.emulator import GUEST_CPUINFO, EmulatedPi, cache_root
+    from edgedrive.pi.emulator import EmulatedPi
+    from edgedrive.pi.rootfs import GUEST_CPUINFO, cache_root
 
     rootfs = EmulatedPi(edge_cfg, src).ensure()
     cache = Path(cache) if cache is not None else cache_root()
@@ -265,7 +266,7 @@ def guest_env(src: Path) -> dict[str, str]:
     thread: numpy's OpenBLAS otherwise starts a worker that polls while idle, and the plugin's counter
     (shared by all guest threads) counted its polling, more of it when the host was loaded (a process
     now and then came out 1.4 % heavier than its siblings)."""
-    from edgedrive.pi.emulator import GUEST_VENV
+    from edgedrive.pi.rootfs import GUEST_VENV
 
     return {"PATH": f"{GUEST_VENV}/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PYTHONHASHSEED": "0",
             "PYTHONDONTWRITEBYTECODE": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(Path(src).resolve())}
@@ -289,10 +290,10 @@ def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:
 
 def guest_argv(bundle: Path, inputs: Path, src: Path, frames: int) -> list[str]:
     """The guest command that runs :mod:`edgedrive.pi.insn_guest` on a bundle's encoder and actor."""
-    from edgedrive.pi.emulator import GUEST_PYTHON
+    from edgedrive.pi.rootfs import GUEST_PYTHON
 
     bundle = Path(bundle).resolve()
-    return [GUEST_PYTHON, str(Path(src).resolve() / "edgedrive" / "insn_guest.py"),
+    return [GUEST_PYTHON, str(Path(src).resolve() / "edgedrive" / "pi" / "insn_guest.py"),
             str(bundle / "encoder.onnx"), str(bundle / "actor.onnx"), str(Path(inputs).resolve()), str(frames)]
 
 
@@ -301,7 +302,9 @@ def write_inputs(path: Path, pixels, nav, frames: int) -> Path:
     them."""
     import numpy as np
 
-    pick = np.linspace(0, len(pixels) - 1, frames).round().astype(int)
+    from edgedrive.core.sampling import evenly_spaced
+
+    pick = evenly_spaced(len(pixels), frames)
     np.savez(path, pixels=pixels[pick], nav=nav[pick])
     return Path(path)
 

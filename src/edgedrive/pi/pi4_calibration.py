@@ -546,7 +546,8 @@ def build_reference_bundles(root: Path, frames_dir: Path, calibration_frames: in
 
     from edgedrive.core import atomic
     from edgedrive.deploy import quantize
-    from edgedrive.train.shards import MANIFEST, load_frames, sha256_file
+    from edgedrive.core.hashing import sha256_file
+    from edgedrive.train.shards import MANIFEST, load_frames
 
     params = reference_params()
     dirs = {"fp32": Path(root) / "fp32", "int8": Path(root) / "int8"}
@@ -679,7 +680,7 @@ def calibrate(bundles: Sequence[Path], frames_dir: Path, reference_dir: Path, *,
     bands. Returns the JSON document."""
     from edgedrive.deploy.bundle import FILES, read_bundle
     from edgedrive.core.config import from_dict
-    from edgedrive.pi.emulator import cache_root
+    from edgedrive.pi.rootfs import cache_root
     from edgedrive.train.shards import load_frames
 
     require_tool("llvm-mc"), require_tool("llvm-mca")
@@ -730,7 +731,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     from edgedrive.core import atomic
-    from edgedrive.pi.emulator import cache_root
+    from edgedrive.pi.rootfs import cache_root
 
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("--bundle", action="append", required=True, type=Path, help="a bundle to calibrate")
