@@ -3,7 +3,10 @@ values are refused with the key named."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
+import re
 import subprocess
 import sys
 import typing
@@ -11,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from omegaconf import OmegaConf
 
 from edgedrive.core import config as C
 from edgedrive.core.compose import CONF_DIR, compose_params
@@ -133,3 +137,71 @@ def test_flatten_gives_dotted_keys():
     flat = C.flatten(cfg)
     assert flat["env.image.width"] == 160
     assert flat["ppo.actor_hidden"] == [64, 64]
+
+
+@functools.lru_cache(maxsize=1)
+def _smoke_data() -> dict:
+    return compose_params(["experiment=smoke"])
+
+
+def _group(name: str, cls: type, **changes):
+    """One group built on its own (no whole Config) from the smoke composition, with ``changes`` applied
+    (``image__width`` reaches into a nested group)."""
+    data = copy.deepcopy(_smoke_data()[name])
+    for path, value in changes.items():
+        *parents, leaf = path.split("__")
+        node = data
+        for key in parents:
+            node = node[key]
+        node[leaf] = value
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), data))
+
+
+GROUP_CHECKS = {
+    "env": C.EnvConfig, "collect": C.CollectConfig, "vae": C.VaeConfig, "ppo": C.PpoConfig,
+    "export": C.ExportConfig, "dataset": C.DatasetConfig, "quantize": C.QuantizeConfig, "edge": C.EdgeConfig,
+    "pil": C.PilConfig, "edge_cost": C.EdgeCostConfig, "gates": C.GatesConfig, "seeds": C.SeedsConfig,
+    "tracking": C.TrackingConfig, "paths": C.PathsConfig,
+}
+
+
+@pytest.mark.parametrize("group", sorted(GROUP_CHECKS))
+def test_each_group_check_passes_the_smoke_values_on_its_own(group):
+    _group(group, GROUP_CHECKS[group]).check()
+
+
+@pytest.mark.parametrize(
+    ("group", "change", "message"),
+    [
+        ("env", {"policy_frequency": 0}, "env.policy_frequency must be a finite number > 0, got 0"),
+        ("env", {"min_speed_kmh": 40.0}, "env.min_speed_kmh < env.target_speed_kmh"),
+        ("env", {"image__width": 0}, "env.image.width must be a finite number > 0, got 0"),  # the nested group's
+        ("env", {"image__ego_column": -1}, "env.image.ego_column must lie in"),
+        ("collect", {"random_action_prob": 2.0}, "collect.random_action_prob must lie in [0, 1]"),
+        ("vae", {"hidden": 0}, "vae.hidden must be a finite number > 0, got 0"),
+        ("ppo", {"lr": float("nan")}, "ppo.lr must be a finite number > 0, got nan"),
+        ("ppo", {"gamma": 1.5}, "ppo.gamma must lie in (0, 1]"),
+        ("export", {"opset": 0}, "export.opset must be a finite number > 0"),
+        ("dataset", {"sigma": 0.0}, "dataset.sigma must be a finite number > 0"),
+        ("quantize", {"calibrate_method": "Median"}, "quantize.calibrate_method must be one of MinMax, Entropy, Percentile"),
+        ("edge", {"port": 65536}, "edge.port must lie in [0, 65535]"),
+        ("pil", {"realtime_rates_hz": []}, "pil.realtime_rates_hz must be distinct rates > 0"),
+        ("pil", {"mode": "async"}, "pil.mode must be one of lockstep, realtime, got 'async'"),
+        ("edge_cost", {"cpi__int8__optimistic": 0.0}, "edge_cost.cpi.int8.optimistic must be a finite number > 0"),
+        ("gates", {"runs": 2}, "gates.runs must be >= 3"),
+    ],
+)
+def test_each_group_check_refuses_its_own_bad_value_naming_the_full_key(group, change, message):
+    cfg = _group(group, GROUP_CHECKS[group], **change)
+    with pytest.raises(C.ConfigError, match=re.escape(message)):
+        cfg.check()
+
+
+def test_rules_relating_groups_are_checked_by_the_whole_config():
+    cfg = C.from_dict(compose_params(["experiment=smoke"]))
+    cfg.quantize.rmse_budget = cfg.gates.int8_rmse_max * 2
+    cfg.quantize.check()  # on its own the budget is fine...
+    with pytest.raises(C.ConfigError, match="must not exceed gates.int8_rmse_max"):
+        cfg.check()  # ...but not against the gate
+    good = C.from_dict(compose_params(["experiment=smoke"]))
+    assert C.validate(good) is good

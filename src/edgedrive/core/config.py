@@ -10,7 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 from omegaconf import OmegaConf
@@ -19,6 +19,23 @@ from omegaconf.errors import OmegaConfBaseException
 
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of range."""
+
+
+def _require_positive(group: Any) -> None:
+    """Every field ``group.POSITIVE`` names (a dotted name reaches into a nested group) must be a finite
+    number > 0; the error names the full key, ``group.PREFIX`` + ``.`` + the field."""
+    for name in group.POSITIVE:
+        value = group
+        for part in name.split("."):
+            value = getattr(value, part)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ConfigError(f"{group.PREFIX}.{name} must be a finite number > 0, got {value!r}")
+
+
+def _require_choice(key: str, value: str, allowed: tuple[str, ...]) -> None:
+    """The value of the full key ``key`` must be one of ``allowed``."""
+    if value not in allowed:
+        raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
 
 
 @dataclass
@@ -33,6 +50,15 @@ class ImageConfig:
     """Scale of the top-down view."""
     ego_column: int
     """Column of the ego vehicle's centre; more columns ahead of it than behind."""
+
+    PREFIX: ClassVar[str] = "env.image"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("width", "height", "pixels_per_m")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a size or scale that is not > 0 or an ego column off the image."""
+        _require_positive(self)
+        if not 0 <= self.ego_column < self.width:
+            raise ConfigError(f"env.image.ego_column must lie in [0, env.image.width), got {self.ego_column}")
 
 
 @dataclass
@@ -81,6 +107,35 @@ class EnvConfig:
     """Training mode: after a failure the next episode starts at the last checkpoint reached."""
     image: ImageConfig
 
+    PREFIX: ClassVar[str] = "env"
+    POSITIVE: ClassVar[tuple[str, ...]] = (
+        "simulation_frequency", "policy_frequency", "route_length_m", "checkpoint_every_m", "max_lane_offset_m",
+        "max_heading_error_deg", "max_steps",
+    )
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value out of range: a size, rate or limit that is not > 0,
+        frequencies that do not divide, a speed band out of order, a start speed outside it, a negative
+        traffic count or a bad traffic speed range; then the image's rules."""
+        _require_positive(self)
+        if self.simulation_frequency % self.policy_frequency:
+            raise ConfigError(
+                f"env.simulation_frequency ({self.simulation_frequency}) must be a multiple of "
+                f"env.policy_frequency ({self.policy_frequency})"
+            )
+        if not 0 < self.min_speed_kmh < self.target_speed_kmh < self.max_speed_kmh:
+            raise ConfigError(
+                "env.min_speed_kmh < env.target_speed_kmh < env.max_speed_kmh must hold, got "
+                f"{self.min_speed_kmh}, {self.target_speed_kmh}, {self.max_speed_kmh}"
+            )
+        if not self.min_speed_kmh <= self.initial_speed_kmh <= self.max_speed_kmh:
+            raise ConfigError(f"env.initial_speed_kmh must lie in the speed band, got {self.initial_speed_kmh}")
+        if self.other_vehicles < 0:
+            raise ConfigError(f"env.other_vehicles must be >= 0, got {self.other_vehicles}")
+        if not 0 < self.traffic_min_speed_kmh <= self.traffic_max_speed_kmh:
+            raise ConfigError("env.traffic_min_speed_kmh must be > 0 and <= env.traffic_max_speed_kmh")
+        self.image.check()
+
 
 @dataclass
 class CollectConfig:
@@ -102,6 +157,15 @@ class CollectConfig:
     """Probability per step of a uniformly random action instead of the controller's."""
     steer_noise: float
     """Std of Gaussian noise added to the controller's steering."""
+
+    PREFIX: ClassVar[str] = "collect"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("frames", "shard_size")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a count that is not > 0 or a probability outside [0, 1]."""
+        _require_positive(self)
+        if not 0 <= self.random_action_prob <= 1:
+            raise ConfigError(f"collect.random_action_prob must lie in [0, 1], got {self.random_action_prob}")
 
 
 @dataclass
@@ -132,6 +196,22 @@ class VaeConfig:
     """Width of the encoder's fully connected layer before the latent heads (the thesis: 1024)."""
     class_weight_power: float
     """Pixel weight ∝ class frequency ** -power in the reconstruction loss (0: the thesis's plain MSE)."""
+
+    PREFIX: ClassVar[str] = "vae"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("latent_dim", "epochs", "batch_size", "lr", "num_threads", "hidden")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a size or rate that is not > 0, a validation share outside (0, 1),
+        conv widths that are not 4 positive numbers or a negative loss weight."""
+        _require_positive(self)
+        if not 0 < self.val_fraction < 1:
+            raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {self.val_fraction}")
+        if len(self.channels) != 4 or min(self.channels) <= 0:
+            raise ConfigError(f"vae.channels must be 4 positive widths, got {self.channels}")
+        if self.class_weight_power < 0:
+            raise ConfigError(f"vae.class_weight_power must be >= 0, got {self.class_weight_power}")
+        if self.kl_weight < 0:
+            raise ConfigError(f"vae.kl_weight must be >= 0, got {self.kl_weight}")
 
 
 SIGMA_DECAY_UNITS = ("episodes", "frames")
@@ -207,6 +287,56 @@ class PpoConfig:
     seed: int
     """Seed of the networks and the environments."""
 
+    PREFIX: ClassVar[str] = "ppo"
+    POSITIVE: ClassVar[tuple[str, ...]] = (
+        "total_frames", "frames_per_batch", "num_workers", "ppo_epochs", "minibatch_size", "lr", "clip_epsilon",
+        "sigma_start", "sigma_min", "sigma_decay_every", "latent_clip", "checkpoint_every_iterations",
+        "select_episodes", "select_finalists", "select_final_episodes",
+    )
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value out of range: a size, count or rate that is not > 0,
+        selection counts, the learning-rate schedule, gamma and lambda, the exploration schedule, batch
+        sizes that do not divide, the navigation scaling and the MLP widths."""
+        _require_positive(self)
+        if self.select_finalists < 1:
+            raise ConfigError(f"ppo.select_finalists must be >= 1, got {self.select_finalists}")
+        if self.select_final_episodes < 0:
+            raise ConfigError(f"ppo.select_final_episodes must be >= 0 (0: no finals), got {self.select_final_episodes}")
+        if self.select_every_iterations < 0:
+            raise ConfigError(
+                f"ppo.select_every_iterations must be >= 0 (0: keep the last policy), got {self.select_every_iterations}"
+            )
+        if not 0 <= self.lr_final_fraction <= 1:
+            raise ConfigError(f"ppo.lr_final_fraction must lie in [0, 1], got {self.lr_final_fraction}")
+        if not 0 < self.gamma <= 1:
+            raise ConfigError(f"ppo.gamma must lie in (0, 1], got {self.gamma}")
+        if not 0 <= self.lmbda <= 1:
+            raise ConfigError(f"ppo.lmbda must lie in [0, 1], got {self.lmbda}")
+        if self.sigma_min > self.sigma_start:
+            raise ConfigError(f"ppo.sigma_min ({self.sigma_min}) must be <= ppo.sigma_start ({self.sigma_start})")
+        if self.sigma_decay < 0:
+            raise ConfigError(f"ppo.sigma_decay must be >= 0, got {self.sigma_decay}")
+        if self.sigma_decay_unit not in SIGMA_DECAY_UNITS:
+            raise ConfigError(
+                f"ppo.sigma_decay_unit must be one of {list(SIGMA_DECAY_UNITS)}, got {self.sigma_decay_unit!r}"
+            )
+        if self.frames_per_batch % self.num_workers:
+            raise ConfigError(
+                f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_workers ({self.num_workers})"
+            )
+        if self.frames_per_batch % self.minibatch_size:
+            raise ConfigError(
+                f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.minibatch_size "
+                f"({self.minibatch_size})"
+            )
+        if len(self.nav_scale) != 5 or any(s <= 0 for s in self.nav_scale):
+            raise ConfigError(f"ppo.nav_scale must be 5 positive numbers, got {self.nav_scale}")
+        if len(self.nav_center) != 5 or not all(math.isfinite(c) for c in self.nav_center):
+            raise ConfigError(f"ppo.nav_center must be 5 finite numbers, got {self.nav_center}")
+        if not self.actor_hidden or not self.critic_hidden or min(self.actor_hidden + self.critic_hidden) <= 0:
+            raise ConfigError("ppo.actor_hidden and ppo.critic_hidden must be non-empty lists of positive widths")
+
 
 @dataclass
 class ExportConfig:
@@ -219,6 +349,13 @@ class ExportConfig:
     parity_atol: float
     """Largest allowed |torch − onnxruntime| on any output."""
 
+    PREFIX: ClassVar[str] = "export"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("opset", "parity_frames", "parity_atol")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value that is not > 0."""
+        _require_positive(self)
+
 
 @dataclass
 class DatasetConfig:
@@ -230,6 +367,13 @@ class DatasetConfig:
     """Exploration std of the sampled action (the thesis's evaluation σ)."""
     seed: int
     """Seed of the environment and of the sampling noise (recorded in the dataset)."""
+
+    PREFIX: ClassVar[str] = "dataset"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("episodes", "sigma")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value that is not > 0."""
+        _require_positive(self)
 
 
 @dataclass
@@ -266,6 +410,28 @@ class QuantizeConfig:
     """The calibration episodes drive seeds drive_seed, drive_seed + 1, ..., the search episodes the next
     ones: never one of the evaluation dataset's."""
 
+    PREFIX: ClassVar[str] = "quantize"
+    POSITIVE: ClassVar[tuple[str, ...]] = (
+        "calibration_frames", "rmse_budget", "search_episodes", "search_frames", "calibration_episode_frames",
+    )
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value out of range: a count or budget that is not > 0, float
+        output layers other than encoder and actor, bias correction without the actor's float output
+        layer, negative counts or an unknown calibration method."""
+        _require_positive(self)
+        if not set(self.float_output_layer) <= {"encoder", "actor"}:
+            raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {self.float_output_layer}")
+        if self.bias_correction and "actor" not in self.float_output_layer:
+            raise ConfigError(
+                "quantize.bias_correction corrects the actor's float output layer: add actor to quantize.float_output_layer"
+            )
+        if self.max_float_layers < 0:
+            raise ConfigError(f"quantize.max_float_layers must be >= 0, got {self.max_float_layers}")
+        if self.calibration_episodes < 0:
+            raise ConfigError(f"quantize.calibration_episodes must be >= 0, got {self.calibration_episodes}")
+        _require_choice("quantize.calibrate_method", self.calibrate_method, ("MinMax", "Entropy", "Percentile"))
+
 
 @dataclass
 class EdgeConfig:
@@ -301,6 +467,20 @@ class EdgeConfig:
     ``${EDGEDRIVE_CACHE:-~/.cache/edgedrive}/keys/pil.key``, created (mode 0600) when missing; for
     runtime=remote the key file the Pi's edge server was started with (required). The path may be
     logged, the key never."""
+
+    PREFIX: ClassVar[str] = "edge"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("connect_timeout_s", "reply_timeout_s", "threads", "latency_repeats")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value out of range: a timeout or count that is not > 0, a
+        negative frame count, an unknown runtime or container engine or a TCP port outside [0, 65535]."""
+        _require_positive(self)
+        if self.latency_frames < 0:
+            raise ConfigError(f"edge.latency_frames must be >= 0, got {self.latency_frames}")
+        _require_choice("edge.runtime", self.runtime, ("rootfs", "proot", "container", "host", "remote"))
+        _require_choice("edge.container_engine", self.container_engine, ("podman", "docker"))
+        if not 0 <= self.port < 65536:
+            raise ConfigError(f"edge.port must lie in [0, 65535], got {self.port}")
 
 
 @dataclass
@@ -339,8 +519,15 @@ class PilConfig:
     stall_s: float
     """...for this long (then SIGCONT); 0 disables the trial. Must be shorter than abort_after_s."""
 
+    PREFIX: ClassVar[str] = "pil"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("episodes", "sigma", "realtime_hz")
+
     def check(self) -> None:
-        """ConfigError naming the key of a fail-safe or stall-trial value out of range."""
+        """ConfigError naming the key of a value out of range: a count, std or rate that is not > 0, an
+        unknown precision or mode, the fail-safe and stall-trial timings and the pil_realtime rates."""
+        _require_positive(self)
+        _require_choice("pil.precision", self.precision, ("fp32", "fp16", "int8"))
+        _require_choice("pil.mode", self.mode, ("lockstep", "realtime"))
         if not (math.isfinite(self.safe_after_ms) and self.safe_after_ms > 0):
             raise ConfigError(f"pil.safe_after_ms must be a finite number > 0, got {self.safe_after_ms!r}")
         if not (math.isfinite(self.abort_after_s) and self.abort_after_s * 1e3 > self.safe_after_ms):
@@ -353,6 +540,9 @@ class PilConfig:
         if not (math.isfinite(self.stall_s) and 0 <= self.stall_s < self.abort_after_s):
             raise ConfigError(f"pil.stall_s must lie in [0, pil.abort_after_s = {self.abort_after_s}) (the trial "
                               f"tests the safe action, not the abort), got {self.stall_s!r}")
+        rates = self.realtime_rates_hz
+        if not rates or not all(math.isfinite(r) and r > 0 for r in rates) or len(set(rates)) != len(rates):
+            raise ConfigError(f"pil.realtime_rates_hz must be distinct rates > 0, got {rates}")
 
 
 @dataclass
@@ -390,6 +580,24 @@ class EdgeCostConfig:
     calibration: str
     """Where the CPI band comes from (the report the calibration command wrote)."""
 
+    PREFIX: ClassVar[str] = "edge_cost"
+    POSITIVE: ClassVar[tuple[str, ...]] = (
+        "processes", "frames", "max_spread", "clock_ghz",
+        "cpi.fp32.optimistic", "cpi.fp32.pessimistic", "cpi.fp16.optimistic", "cpi.fp16.pessimistic",
+        "cpi.int8.optimistic", "cpi.int8.pessimistic",
+    )
+
+    def check(self) -> None:
+        """ConfigError naming the key of a value that is not > 0, a CPI band whose optimistic end lies
+        above its pessimistic one or fewer than 3 counted processes."""
+        _require_positive(self)
+        for p in ("fp32", "fp16", "int8"):
+            band = getattr(self.cpi, p)
+            if band.optimistic > band.pessimistic:
+                raise ConfigError(f"edge_cost.cpi.{p}: optimistic ({band.optimistic}) must be <= pessimistic ({band.pessimistic})")
+        if self.processes < 3:
+            raise ConfigError(f"edge_cost.processes must be >= 3 (the spread across processes is checked), got {self.processes}")
+
 
 @dataclass
 class GatesConfig:
@@ -416,6 +624,21 @@ class GatesConfig:
     runs: int
     """Repeated measurements behind every measured median (>= 3)."""
 
+    PREFIX: ClassVar[str] = "gates"
+    POSITIVE: ClassVar[tuple[str, ...]] = ("int8_rmse_max", "policy_period_ms", "distance_ratio_min")
+
+    def check(self) -> None:
+        """ConfigError naming the key of a threshold that is not > 0, a negative champion margin, a
+        real-time margin outside [0, 1) or fewer than 3 runs."""
+        _require_positive(self)
+        for key in ("rmse_vs_champion_max_increase", "insns_vs_champion_margin", "distance_ratio_vs_champion_max_drop"):
+            if not getattr(self, key) >= 0:
+                raise ConfigError(f"gates.{key} must be >= 0, got {getattr(self, key)}")
+        if not 0 <= self.realtime_margin < 1:
+            raise ConfigError(f"gates.realtime_margin must lie in [0, 1), got {self.realtime_margin}")
+        if self.runs < 3:
+            raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {self.runs}")
+
 
 @dataclass
 class SeedsConfig:
@@ -424,6 +647,9 @@ class SeedsConfig:
     extra: list[int]
     """PPO seeds trained and evaluated besides ``ppo.seed`` (the main pipeline's, evaluated by
     generate_dataset); the table covers ``ppo.seed`` + these."""
+
+    def check(self) -> None:
+        """No rule of its own: the seeds must differ from ``ppo.seed``, so Config.check checks them."""
 
 
 @dataclass
@@ -434,6 +660,9 @@ class TrackingConfig:
     """Embedded default: a local SQLite store."""
     experiment: str
     """MLflow experiment name."""
+
+    def check(self) -> None:
+        """No rule beyond the types."""
 
 
 @dataclass
@@ -453,6 +682,9 @@ class PathsConfig:
     pil: str
     seeds: str
     """The seed study's runs: per seed, <seeds>/<seed>/{model,checkpoints,metrics,plots,reports} (seeds/dvc.yaml is its pipeline)."""
+
+    def check(self) -> None:
+        """No rule beyond the types."""
 
 
 @dataclass
@@ -476,203 +708,43 @@ class Config:
     experiment_name: str
     """Which preset composed this config."""
 
-
-def _positive(cfg: Config) -> dict[str, float]:
-    return {
-        "env.simulation_frequency": cfg.env.simulation_frequency,
-        "env.policy_frequency": cfg.env.policy_frequency,
-        "env.route_length_m": cfg.env.route_length_m,
-        "env.checkpoint_every_m": cfg.env.checkpoint_every_m,
-        "env.max_lane_offset_m": cfg.env.max_lane_offset_m,
-        "env.max_heading_error_deg": cfg.env.max_heading_error_deg,
-        "env.max_steps": cfg.env.max_steps,
-        "env.image.width": cfg.env.image.width,
-        "env.image.height": cfg.env.image.height,
-        "env.image.pixels_per_m": cfg.env.image.pixels_per_m,
-        "collect.frames": cfg.collect.frames,
-        "collect.shard_size": cfg.collect.shard_size,
-        "vae.latent_dim": cfg.vae.latent_dim,
-        "vae.epochs": cfg.vae.epochs,
-        "vae.batch_size": cfg.vae.batch_size,
-        "vae.lr": cfg.vae.lr,
-        "vae.num_threads": cfg.vae.num_threads,
-        "ppo.total_frames": cfg.ppo.total_frames,
-        "ppo.frames_per_batch": cfg.ppo.frames_per_batch,
-        "ppo.num_workers": cfg.ppo.num_workers,
-        "ppo.ppo_epochs": cfg.ppo.ppo_epochs,
-        "ppo.minibatch_size": cfg.ppo.minibatch_size,
-        "ppo.lr": cfg.ppo.lr,
-        "ppo.clip_epsilon": cfg.ppo.clip_epsilon,
-        "ppo.sigma_start": cfg.ppo.sigma_start,
-        "ppo.sigma_min": cfg.ppo.sigma_min,
-        "ppo.sigma_decay_every": cfg.ppo.sigma_decay_every,
-        "ppo.latent_clip": cfg.ppo.latent_clip,
-        "ppo.checkpoint_every_iterations": cfg.ppo.checkpoint_every_iterations,
-        "ppo.select_episodes": cfg.ppo.select_episodes,
-        "ppo.select_finalists": cfg.ppo.select_finalists,
-        "ppo.select_final_episodes": cfg.ppo.select_final_episodes,
-        "export.opset": cfg.export.opset,
-        "export.parity_frames": cfg.export.parity_frames,
-        "export.parity_atol": cfg.export.parity_atol,
-        "dataset.episodes": cfg.dataset.episodes,
-        "dataset.sigma": cfg.dataset.sigma,
-        "quantize.calibration_frames": cfg.quantize.calibration_frames,
-        "quantize.rmse_budget": cfg.quantize.rmse_budget,
-        "quantize.search_episodes": cfg.quantize.search_episodes,
-        "quantize.search_frames": cfg.quantize.search_frames,
-        "quantize.calibration_episode_frames": cfg.quantize.calibration_episode_frames,
-        "edge.connect_timeout_s": cfg.edge.connect_timeout_s,
-        "edge.reply_timeout_s": cfg.edge.reply_timeout_s,
-        "edge.threads": cfg.edge.threads,
-        "edge.latency_repeats": cfg.edge.latency_repeats,
-        "vae.hidden": cfg.vae.hidden,
-        "pil.episodes": cfg.pil.episodes,
-        "pil.sigma": cfg.pil.sigma,
-        "pil.realtime_hz": cfg.pil.realtime_hz,
-        "gates.int8_rmse_max": cfg.gates.int8_rmse_max,
-        "gates.policy_period_ms": cfg.gates.policy_period_ms,
-        "gates.distance_ratio_min": cfg.gates.distance_ratio_min,
-        "edge_cost.processes": cfg.edge_cost.processes,
-        "edge_cost.frames": cfg.edge_cost.frames,
-        "edge_cost.max_spread": cfg.edge_cost.max_spread,
-        "edge_cost.clock_ghz": cfg.edge_cost.clock_ghz,
-        **{f"edge_cost.cpi.{p}.{end}": getattr(getattr(cfg.edge_cost.cpi, p), end)
-           for p in ("fp32", "fp16", "int8") for end in ("optimistic", "pessimistic")},
-    }
+    def check(self) -> None:
+        """ConfigError naming the key of a value out of range: every group's own rules, then the rules
+        that relate several groups (the quantization budget and the INT8 gate, the seeds quantize drives
+        and the evaluation's, the PIL episodes and the dataset's, the seed study and ppo.seed)."""
+        for group in (self.env, self.collect, self.vae, self.ppo, self.export, self.dataset, self.quantize,
+                      self.edge, self.pil, self.edge_cost, self.gates, self.seeds, self.tracking, self.paths):
+            group.check()
+        q = self.quantize
+        if q.rmse_budget > self.gates.int8_rmse_max:
+            raise ConfigError(f"quantize.rmse_budget ({q.rmse_budget}) must not exceed gates.int8_rmse_max ({self.gates.int8_rmse_max})")
+        evaluation = range(self.dataset.seed, self.dataset.seed + self.dataset.episodes)
+        driven = range(q.drive_seed, q.drive_seed + q.calibration_episodes + q.search_episodes)
+        if set(evaluation) & set(driven) or self.pil.seed in driven:
+            raise ConfigError(
+                f"quantize.drive_seed: the calibration and search episodes' seeds {driven.start}..{driven.stop - 1} overlap "
+                f"the evaluation dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): quantize must not see them"
+            )
+        if self.pil.episodes > self.dataset.episodes:
+            raise ConfigError(
+                f"pil.episodes ({self.pil.episodes}) must be <= dataset.episodes ({self.dataset.episodes}): "
+                "each PIL episode is compared with the host episode of the same seed"
+            )
+        if not 1 <= self.pil.realtime_episodes <= self.dataset.episodes:
+            raise ConfigError(
+                f"pil.realtime_episodes must lie in [1, dataset.episodes = {self.dataset.episodes}], got {self.pil.realtime_episodes}"
+            )
+        seeds = self.seeds.extra
+        if not seeds or len(set(seeds)) != len(seeds) or self.ppo.seed in seeds or min(seeds) < 0:
+            raise ConfigError(
+                f"seeds.extra must be distinct non-negative seeds other than ppo.seed ({self.ppo.seed}), got {seeds}"
+            )
 
 
 def validate(cfg: Config) -> Config:
-    """Check ranges and relations the types cannot express; raise ConfigError naming the key."""
-    for key, value in _positive(cfg).items():
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ConfigError(f"{key} must be a finite number > 0, got {value!r}")
-    e = cfg.env
-    if e.simulation_frequency % e.policy_frequency:
-        raise ConfigError(
-            f"env.simulation_frequency ({e.simulation_frequency}) must be a multiple of "
-            f"env.policy_frequency ({e.policy_frequency})"
-        )
-    if not 0 < e.min_speed_kmh < e.target_speed_kmh < e.max_speed_kmh:
-        raise ConfigError(
-            "env.min_speed_kmh < env.target_speed_kmh < env.max_speed_kmh must hold, got "
-            f"{e.min_speed_kmh}, {e.target_speed_kmh}, {e.max_speed_kmh}"
-        )
-    if not e.min_speed_kmh <= e.initial_speed_kmh <= e.max_speed_kmh:
-        raise ConfigError(f"env.initial_speed_kmh must lie in the speed band, got {e.initial_speed_kmh}")
-    if e.other_vehicles < 0:
-        raise ConfigError(f"env.other_vehicles must be >= 0, got {e.other_vehicles}")
-    if not 0 < e.traffic_min_speed_kmh <= e.traffic_max_speed_kmh:
-        raise ConfigError("env.traffic_min_speed_kmh must be > 0 and <= env.traffic_max_speed_kmh")
-    if not 0 <= e.image.ego_column < e.image.width:
-        raise ConfigError(f"env.image.ego_column must lie in [0, env.image.width), got {e.image.ego_column}")
-    if not 0 <= cfg.collect.random_action_prob <= 1:
-        raise ConfigError(f"collect.random_action_prob must lie in [0, 1], got {cfg.collect.random_action_prob}")
-    if not 0 < cfg.vae.val_fraction < 1:
-        raise ConfigError(f"vae.val_fraction must lie in (0, 1), got {cfg.vae.val_fraction}")
-    if len(cfg.vae.channels) != 4 or min(cfg.vae.channels) <= 0:
-        raise ConfigError(f"vae.channels must be 4 positive widths, got {cfg.vae.channels}")
-    if not set(cfg.quantize.float_output_layer) <= {"encoder", "actor"}:
-        raise ConfigError(f"quantize.float_output_layer may name encoder and actor only, got {cfg.quantize.float_output_layer}")
-    if cfg.quantize.bias_correction and "actor" not in cfg.quantize.float_output_layer:
-        raise ConfigError("quantize.bias_correction corrects the actor's float output layer: add actor to quantize.float_output_layer")
-    q = cfg.quantize
-    if q.rmse_budget > cfg.gates.int8_rmse_max:
-        raise ConfigError(f"quantize.rmse_budget ({q.rmse_budget}) must not exceed gates.int8_rmse_max ({cfg.gates.int8_rmse_max})")
-    if q.max_float_layers < 0:
-        raise ConfigError(f"quantize.max_float_layers must be >= 0, got {q.max_float_layers}")
-    if q.calibration_episodes < 0:
-        raise ConfigError(f"quantize.calibration_episodes must be >= 0, got {q.calibration_episodes}")
-    evaluation = range(cfg.dataset.seed, cfg.dataset.seed + cfg.dataset.episodes)
-    driven = range(q.drive_seed, q.drive_seed + q.calibration_episodes + q.search_episodes)
-    if set(evaluation) & set(driven) or cfg.pil.seed in driven:
-        raise ConfigError(
-            f"quantize.drive_seed: the calibration and search episodes' seeds {driven.start}..{driven.stop - 1} overlap "
-            f"the evaluation dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): quantize must not see them"
-        )
-    if cfg.edge.latency_frames < 0:
-        raise ConfigError(f"edge.latency_frames must be >= 0, got {cfg.edge.latency_frames}")
-    if cfg.ppo.select_finalists < 1:
-        raise ConfigError(f"ppo.select_finalists must be >= 1, got {cfg.ppo.select_finalists}")
-    if cfg.ppo.select_final_episodes < 0:
-        raise ConfigError(f"ppo.select_final_episodes must be >= 0 (0: no finals), got {cfg.ppo.select_final_episodes}")
-    if cfg.ppo.select_every_iterations < 0:
-        raise ConfigError(f"ppo.select_every_iterations must be >= 0 (0: keep the last policy), got {cfg.ppo.select_every_iterations}")
-    if not 0 <= cfg.ppo.lr_final_fraction <= 1:
-        raise ConfigError(f"ppo.lr_final_fraction must lie in [0, 1], got {cfg.ppo.lr_final_fraction}")
-    if cfg.vae.class_weight_power < 0:
-        raise ConfigError(f"vae.class_weight_power must be >= 0, got {cfg.vae.class_weight_power}")
-    if cfg.vae.kl_weight < 0:
-        raise ConfigError(f"vae.kl_weight must be >= 0, got {cfg.vae.kl_weight}")
-    choices = {
-        "quantize.calibrate_method": (cfg.quantize.calibrate_method, ("MinMax", "Entropy", "Percentile")),
-        "edge.runtime": (cfg.edge.runtime, ("rootfs", "proot", "container", "host", "remote")),
-        "edge.container_engine": (cfg.edge.container_engine, ("podman", "docker")),
-        "pil.precision": (cfg.pil.precision, ("fp32", "fp16", "int8")),
-        "pil.mode": (cfg.pil.mode, ("lockstep", "realtime")),
-    }
-    for key, (value, allowed) in choices.items():
-        if value not in allowed:
-            raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
-    if not 0 <= cfg.edge.port < 65536:
-        raise ConfigError(f"edge.port must lie in [0, 65535], got {cfg.edge.port}")
-    if cfg.pil.episodes > cfg.dataset.episodes:
-        raise ConfigError(
-            f"pil.episodes ({cfg.pil.episodes}) must be <= dataset.episodes ({cfg.dataset.episodes}): "
-            "each PIL episode is compared with the host episode of the same seed"
-        )
-    if not 1 <= cfg.pil.realtime_episodes <= cfg.dataset.episodes:
-        raise ConfigError(
-            f"pil.realtime_episodes must lie in [1, dataset.episodes = {cfg.dataset.episodes}], got {cfg.pil.realtime_episodes}"
-        )
-    cfg.pil.check()
-    rates = cfg.pil.realtime_rates_hz
-    if not rates or not all(math.isfinite(r) and r > 0 for r in rates) or len(set(rates)) != len(rates):
-        raise ConfigError(f"pil.realtime_rates_hz must be distinct rates > 0, got {rates}")
-    g = cfg.gates
-    for key in ("rmse_vs_champion_max_increase", "insns_vs_champion_margin", "distance_ratio_vs_champion_max_drop"):
-        if not getattr(g, key) >= 0:
-            raise ConfigError(f"gates.{key} must be >= 0, got {getattr(g, key)}")
-    if not 0 <= g.realtime_margin < 1:
-        raise ConfigError(f"gates.realtime_margin must lie in [0, 1), got {g.realtime_margin}")
-    for p in ("fp32", "fp16", "int8"):
-        band = getattr(cfg.edge_cost.cpi, p)
-        if band.optimistic > band.pessimistic:
-            raise ConfigError(f"edge_cost.cpi.{p}: optimistic ({band.optimistic}) must be <= pessimistic ({band.pessimistic})")
-    if cfg.edge_cost.processes < 3:
-        raise ConfigError(f"edge_cost.processes must be >= 3 (the spread across processes is checked), got {cfg.edge_cost.processes}")
-    if cfg.gates.runs < 3:
-        raise ConfigError(f"gates.runs must be >= 3 (a median needs a spread), got {cfg.gates.runs}")
-    seeds = cfg.seeds.extra
-    if not seeds or len(set(seeds)) != len(seeds) or cfg.ppo.seed in seeds or min(seeds) < 0:
-        raise ConfigError(
-            f"seeds.extra must be distinct non-negative seeds other than ppo.seed ({cfg.ppo.seed}), got {seeds}"
-        )
-    p = cfg.ppo
-    if not 0 < p.gamma <= 1:
-        raise ConfigError(f"ppo.gamma must lie in (0, 1], got {p.gamma}")
-    if not 0 <= p.lmbda <= 1:
-        raise ConfigError(f"ppo.lmbda must lie in [0, 1], got {p.lmbda}")
-    if p.sigma_min > p.sigma_start:
-        raise ConfigError(f"ppo.sigma_min ({p.sigma_min}) must be <= ppo.sigma_start ({p.sigma_start})")
-    if p.sigma_decay < 0:
-        raise ConfigError(f"ppo.sigma_decay must be >= 0, got {p.sigma_decay}")
-    if p.sigma_decay_unit not in SIGMA_DECAY_UNITS:
-        raise ConfigError(f"ppo.sigma_decay_unit must be one of {list(SIGMA_DECAY_UNITS)}, got {p.sigma_decay_unit!r}")
-    if p.frames_per_batch % p.num_workers:
-        raise ConfigError(
-            f"ppo.frames_per_batch ({p.frames_per_batch}) must be a multiple of ppo.num_workers ({p.num_workers})"
-        )
-    if p.frames_per_batch % p.minibatch_size:
-        raise ConfigError(
-            f"ppo.frames_per_batch ({p.frames_per_batch}) must be a multiple of ppo.minibatch_size "
-            f"({p.minibatch_size})"
-        )
-    if len(p.nav_scale) != 5 or any(s <= 0 for s in p.nav_scale):
-        raise ConfigError(f"ppo.nav_scale must be 5 positive numbers, got {p.nav_scale}")
-    if len(p.nav_center) != 5 or not all(math.isfinite(c) for c in p.nav_center):
-        raise ConfigError(f"ppo.nav_center must be 5 finite numbers, got {p.nav_center}")
-    if not p.actor_hidden or not p.critic_hidden or min(p.actor_hidden + p.critic_hidden) <= 0:
-        raise ConfigError("ppo.actor_hidden and ppo.critic_hidden must be non-empty lists of positive widths")
+    """Check ranges and relations the types cannot express (``cfg.check()``); raise ConfigError naming
+    the key; return ``cfg``."""
+    cfg.check()
     return cfg
 
 
