@@ -8,9 +8,9 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from edgedrive.core import atomic, tracking
+from edgedrive.core.progress import progress as progress_of
 from edgedrive.train import shards
 from edgedrive.core.config import Config
 from edgedrive.sim.controller import ExplorationController
@@ -34,7 +34,7 @@ def collect_frames(cfg: Config, out_dir: Path, progress: bool = True) -> dict:
     outcomes: Counter[str] = Counter()
     filled = 0
     start = time.perf_counter()
-    for _ in tqdm(range(c.frames), desc="collect", unit="frame", disable=not progress, mininterval=2.0):
+    for _ in progress_of(range(c.frames), "collect", "frame", enabled=progress):
         frames[filled], navs[filled] = obs["pixels"], obs["nav"]
         filled += 1
         if filled == c.shard_size:

@@ -24,6 +24,7 @@ from torch import nn
 from edgedrive.core import atomic
 from edgedrive.train.class_weights import class_frequencies, class_weights, colour_codes, per_class_squared_error, pixel_weights
 from edgedrive.core.config import Config
+from edgedrive.core.progress import progress
 from edgedrive.sim.palette import CLASSES
 from edgedrive.train.model_files import load_checkpoint, save_checkpoint
 from edgedrive.core.stage import StageError
@@ -293,14 +294,11 @@ def train_epoch(
     desc: str,
 ) -> tuple[float, float, float]:
     """One pass over ``frames[index]`` in shuffled batches; (loss per frame, KL per frame, frames/s)."""
-    from tqdm import tqdm
-
     model.train()
     order = index[torch.randperm(len(index), generator=generator).numpy()]
     total = kl_sum = 0.0
     started = time.perf_counter()
-    bar = tqdm(range(0, len(order), batch_size), desc=desc, unit="batch", leave=False)
-    for start in bar:
+    for start in progress(range(0, len(order), batch_size), desc, "batch", every_s=30.0):
         # frames stay uint8 in memory; only the batch becomes float
         x = torch.from_numpy(frames[order[start : start + batch_size]])
         recon, mu, logvar = model(x)
@@ -310,8 +308,6 @@ def train_epoch(
         optimizer.step()
         total += loss.item() * len(x)
         kl_sum += kl.item() * len(x)
-        bar.set_postfix(loss=f"{loss.item():.1f}", refresh=False)
-    bar.close()
     seconds = time.perf_counter() - started
     return total / len(order), kl_sum / len(order), len(order) / seconds
 
