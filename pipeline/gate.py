@@ -2,7 +2,7 @@
 
 import sys
 
-from edgedrive.evaluate.gates import gate_stage
+from edgedrive.evaluate.gate_stage import gate_stage
 from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":

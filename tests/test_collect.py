@@ -11,6 +11,7 @@ from edgedrive.train import shards
 from edgedrive.train.collect import collect_frames
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
+from edgedrive.core.hashing import sha256_file
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def test_manifest_counts_and_checksums(collected):
     assert manifest["total_frames"] == 600 == stats["frames"]
     assert [s["count"] for s in manifest["shards"]] == [250, 250, 100]
     for entry in manifest["shards"]:
-        assert shards.sha256_file(out / entry["file"]) == entry["sha256"]
+        assert sha256_file(out / entry["file"]) == entry["sha256"]
     frames, nav = shards.load_frames(out, with_nav=True)
     assert frames.shape == (600, 80, 160, 3) and frames.dtype == np.uint8 and nav.shape == (600, 5)
     # the manifest is hashed with the frames by DVC: no timing in it, only in the stage's metrics

@@ -127,7 +127,7 @@ def test_a_qemu_without_plugins_fails_the_stage_closed(tmp_path, monkeypatch, bu
     rng = np.random.default_rng(0)
     np.savez(dataset / "episode_000.npz", pixels=rng.integers(0, 7, (4, 80, 160, 3), dtype=np.uint8),
              nav=rng.normal(size=(4, 5)).astype(np.float32))
-    from edgedrive.train.shards import sha256_file
+    from edgedrive.core.hashing import sha256_file
 
     (dataset / "episodes.json").write_text(json.dumps({"episodes": [
         {"file": "episode_000.npz", "sha256": sha256_file(dataset / "episode_000.npz")}]}))

@@ -21,10 +21,12 @@ from edgedrive.train import shards
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import Config, from_dict
 from edgedrive.deploy.export import export_stage, ort_session
-from edgedrive.train.ppo import build_agent, save_policy
+from edgedrive.train.ppo_checkpoints import save_policy
+from edgedrive.train.ppo_setup import build_agent
 from edgedrive.deploy.quantize import quantize_stage
 from edgedrive.core.stage import StageError
 from edgedrive.train.vae import VAE, save_vae
+from edgedrive.core.hashing import sha256_file
 
 pytestmark = pytest.mark.slow  # real export and quantize stages (about 20 s in all)
 
@@ -168,10 +170,10 @@ def test_manifests_match_files_and_sources(staged):
         assert manifest["eval_sigma"] == pytest.approx(cfg.ppo.sigma_min)
         for name in ("encoder.onnx", "actor.onnx"):
             path = directory / name
-            assert manifest["files"][name] == {"sha256": shards.sha256_file(path), "bytes": path.stat().st_size}
+            assert manifest["files"][name] == {"sha256": sha256_file(path), "bytes": path.stat().st_size}
         assert manifest["source"] == {
-            "vae_sha256": shards.sha256_file(Path(cfg.paths.vae)),
-            "policy_sha256": shards.sha256_file(Path(cfg.paths.policy)),
+            "vae_sha256": sha256_file(Path(cfg.paths.vae)),
+            "policy_sha256": sha256_file(Path(cfg.paths.policy)),
         }
 
 

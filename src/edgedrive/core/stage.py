@@ -9,14 +9,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from edgedrive.core.config import Config, ConfigError, load
-from edgedrive.train.shards import ShardError
 
 
 class StageError(RuntimeError):
     """A stage cannot proceed: a missing input, a bad model file, a failed gate."""
 
 
-KNOWN_ERRORS = (ConfigError, ShardError, StageError, FileNotFoundError)
+KNOWN_ERRORS = (ConfigError, StageError, FileNotFoundError)
 
 
 def stage_main(stage: str, run: Callable[[Config], None], params: str | Path = "params.yaml") -> int:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from edgedrive.core import atomic
-from edgedrive.train.shards import sha256_file
+from edgedrive.core.hashing import sha256_file
 from edgedrive.core.stage import StageError
 
 FORMAT = "edgedrive.bundle/1"

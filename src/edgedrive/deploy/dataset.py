@@ -104,7 +104,7 @@ def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray
 
 def generate_dataset_stage(cfg: Config) -> None:
     """DVC stage ``generate_dataset``."""
-    from edgedrive.train.shards import sha256_file
+    from edgedrive.core.hashing import sha256_file
 
     d = cfg.dataset
     bundle_dir = Path(cfg.paths.onnx) / "fp32"

@@ -29,8 +29,9 @@ from edgedrive.core import atomic
 from edgedrive.deploy import bundle
 from edgedrive.train.agent import NAV_DIM, ActorMean, StateBuilder, state_dim
 from edgedrive.core.config import Config
-from edgedrive.train.ppo import load_policy
-from edgedrive.train.shards import sha256_file
+from edgedrive.train.ppo_checkpoints import load_policy
+from edgedrive.core.hashing import sha256_file
+from edgedrive.core.sampling import evenly_spaced
 from edgedrive.core.stage import StageError
 from edgedrive.train.vae import VAE, MeanEncoder, load_vae
 
@@ -63,7 +64,7 @@ class EdgeActor(nn.Module):
 
 
 def edge_actor(policy: dict[str, Any]) -> EdgeActor:
-    """The exportable actor of a policy file (as written by :func:`edgedrive.train.ppo.save_policy`)."""
+    """The exportable actor of a policy file (as written by :func:`edgedrive.train.ppo_checkpoints.save_policy`)."""
     try:
         actor = ActorMean(state_dim(int(policy["latent_dim"])), [int(w) for w in policy["actor_hidden"]])
         actor.load_state_dict(policy["actor"])
@@ -129,14 +130,6 @@ def run_bundle(
         latents.append(latent)
         means.append(actor.run(None, feeds)[0])
     return np.concatenate(latents), np.concatenate(means)
-
-
-def evenly_spaced(n: int, count: int) -> np.ndarray:
-    """``count`` indices spread over ``range(n)`` (all of them when n <= count): parity frames from the
-    whole collect run, not only its first episode."""
-    if n <= count:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, count).round().astype(np.int64))
 
 
 @torch.no_grad()

@@ -39,7 +39,8 @@ from onnxruntime.transformers.onnx_model import OnnxModel
 from edgedrive.core import atomic
 from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, QuantizeConfig
-from edgedrive.deploy.export import evenly_spaced, ort_session, run_bundle
+from edgedrive.core.sampling import evenly_spaced
+from edgedrive.deploy.export import ort_session, run_bundle
 from edgedrive.deploy.mixed_precision import Layer, SearchResult, greedy_float_layers, quantizable_layers, search_markdown
 from edgedrive.core.stage import StageError
 from edgedrive.core.stats import rmse_vs_reference

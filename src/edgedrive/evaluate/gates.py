@@ -1,5 +1,5 @@
-"""The gates: thresholds from conf/gates against a candidate's figures (:mod:`edgedrive.evaluate.figures`), and
-the gate stage that records the verdicts and registers the candidate (:mod:`edgedrive.evaluate.registry`).
+"""The gates: thresholds from conf/gates against a candidate's figures (:mod:`edgedrive.evaluate.figures`);
+the gate stage that records the verdicts and registers the candidate is :mod:`edgedrive.evaluate.gate_stage`.
 
 The gates read figures the host's load cannot move: the INT8 RMSE, the guest instruction counts, the
 PIL distance ratio, and the pessimistic estimated Pi 4 step (counted compute + measured communication)
@@ -15,18 +15,14 @@ from those numbers (``promote`` and ``deploy`` do, from the registered version's
 from __future__ import annotations
 
 import json
-import logging
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-from edgedrive.core import atomic, tracking
 from edgedrive.core.config import Config, GatesConfig
 from edgedrive.evaluate.figures import Figure, version_figures
 from edgedrive.core.stage import StageError
-
-log = logging.getLogger(__name__)
 
 GATED = "int8"
 """The precision the PIL stage drives and the gates judge: the one a Pi runs."""
@@ -225,68 +221,3 @@ def gate_markdown(results: list[Verdict], champion: Champion | None = None, figu
                       f"per frame, PIL step {info['pil_emulated.loop_ms']:.4g} ms, communication "
                       f"{info['pil_emulated.comm_ms']:.4g} ms (medians)."]
     return "\n".join(lines) + "\n"
-
-
-def write_verdicts(cfg: Config, results: list[Verdict], figures: dict[str, Figure], champion: Champion | None,
-                   extra: dict | None = None) -> dict:
-    """gate.json and gate.md in ``paths.metrics`` / ``paths.reports``; the report written."""
-    report = {
-        "passed": all(v.passed for v in results),
-        "verdicts": [v.record() for v in results],
-        "champion": asdict(champion) if champion else None,
-        "informational": informational(figures),
-        **(extra or {}),
-    }
-    atomic.write_json(Path(cfg.paths.metrics) / "gate.json", report)
-    atomic.write_text(Path(cfg.paths.reports) / "gate.md", gate_markdown(results, champion, figures))
-    return report
-
-
-def _judge(cfg: Config, client, inputs: GateInputs) -> tuple[list[Verdict], dict[str, Figure], Champion | None]:
-    from edgedrive.evaluate import registry
-
-    figures = inputs.figures(GATED)
-    champion = registry.read_champion(client)
-    return verdicts(cfg.gates, figures, champion), figures, champion
-
-
-def _log(results: list[Verdict]) -> None:
-    for v in results:
-        log.info("gate %-26s %s", v.gate, v.text())
-
-
-def gate_stage(cfg: Config) -> None:
-    """DVC stage ``gate``: the verdicts, every precision registered (:func:`edgedrive.evaluate.registry.register`),
-    exit non-zero when a gate fails."""
-    import mlflow
-
-    from edgedrive.evaluate import registry
-
-    inputs = read_inputs(cfg)
-    with tracking.stage_run("gate", cfg) as run:
-        client = mlflow.MlflowClient()
-        results, figures, champion = _judge(cfg, client, inputs)
-        versions = registry.register(cfg, client, run, inputs, results, champion)
-        report = write_verdicts(cfg, results, figures, champion, {"registered": versions})
-        mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
-        mlflow.log_artifact(str(Path(cfg.paths.reports) / "gate.md"))
-        registry.log_versions_table(client)
-    _log(results)
-    if not report["passed"]:
-        failed = ", ".join(v.gate for v in results if not v.passed)
-        raise GateFailed(f"gates failed: {failed} (see {Path(cfg.paths.metrics) / 'gate.json'}); versions registered as failed")
-
-
-def study_gate_stage(cfg: Config) -> None:
-    """The gates of a seed-study run (``seeds/dvc.yaml``): the same verdicts (against the same
-    champion), recorded in its gate.json and MLflow, but nothing registered (a study's models are not
-    candidates) and no failure exit, so the study tabulates every seed's verdicts."""
-    import mlflow
-
-    inputs = read_inputs(cfg)
-    with tracking.stage_run("gate", cfg):
-        results, figures, champion = _judge(cfg, mlflow.MlflowClient(), inputs)
-        mlflow.log_metrics({**{k: f.value for k, f in figures.items()}, **gate_metrics(results)})
-        write_verdicts(cfg, results, figures, champion)
-        mlflow.log_artifact(str(Path(cfg.paths.metrics) / "gate.json"))
-    _log(results)

@@ -5,7 +5,6 @@ Readers verify every shard against the manifest and name the file that is missin
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,20 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from edgedrive.core import atomic
+from edgedrive.core.hashing import sha256_file
+from edgedrive.core.stage import StageError
 
 MANIFEST = "manifest.json"
 
 
-class ShardError(RuntimeError):
+class ShardError(StageError):
     """A shard or the manifest is missing, corrupt, or does not match the manifest."""
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
