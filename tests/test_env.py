@@ -448,7 +448,7 @@ def torchrl_env(cfg: Config, tmp_path: Path):
     """make_torchrl_env with a freshly initialised VAE (torch threads restored afterwards)."""
     import torch
 
-    from edgedrive.train.ppo import make_torchrl_env
+    from edgedrive.train.ppo_setup import make_torchrl_env
     from edgedrive.train.vae import VAE, save_vae
 
     threads = torch.get_num_threads()

@@ -110,7 +110,8 @@ def exported(tmp_path_factory):
 
     from edgedrive.train import shards
     from edgedrive.deploy.export import export_stage
-    from edgedrive.train.ppo import build_agent, save_policy
+    from edgedrive.train.ppo_checkpoints import save_policy
+    from edgedrive.train.ppo_setup import build_agent
     from edgedrive.train.vae import save_vae
     from test_export_quantize import LATENT, road_frames, small_vae
 

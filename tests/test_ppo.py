@@ -10,7 +10,8 @@ import torch
 
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.train.ppo import build_agent, load_policy, make_collector
+from edgedrive.train.ppo_checkpoints import load_policy
+from edgedrive.train.ppo_setup import build_agent, make_collector
 from edgedrive.core.stage import StageError
 from edgedrive.train.vae import VAE, save_vae
 
@@ -65,7 +66,8 @@ def test_finals_keep_the_finalist_that_drove_best_and_its_weights(smoke_cfg, tmp
     the same reward (evaluation is seeded), and the finals rank by completed routes, then reward."""
     import mlflow
 
-    from edgedrive.train.ppo import FINALS_SEED_OFFSET, evaluate, round_rank, train
+    from edgedrive.train.ppo import train
+    from edgedrive.train.ppo_eval import FINALS_SEED_OFFSET, evaluate, round_rank
     from edgedrive.train.vae import MeanEncoder, load_vae
 
     monkeypatch.chdir(tmp_path)  # the resumable checkpoint's relative path lands here

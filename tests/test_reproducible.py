@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from conftest import _run
-from edgedrive.train.ppo import COLLECTOR_SEED_OFFSET, collector_seed
+from edgedrive.train.ppo_setup import COLLECTOR_SEED_OFFSET, collector_seed
 
 pytestmark = pytest.mark.slow
 

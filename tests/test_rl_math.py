@@ -10,7 +10,8 @@ import torch
 from tensordict import TensorDict
 
 from edgedrive.train.agent import state_dim
-from edgedrive.train.ppo import build_agent, exploration_sigma, make_advantage
+from edgedrive.train.ppo import exploration_sigma
+from edgedrive.train.ppo_setup import build_agent, make_advantage
 from edgedrive.train.rl_math import gae_reference, sigma_schedule
 
 
@@ -102,7 +103,7 @@ def test_torchrl_gae_as_configured_matches_reference(lmbda, seed):
 
 
 def test_selection_score_and_best_round_known_answers():
-    from edgedrive.train.ppo import best_round, selection_score
+    from edgedrive.train.ppo_eval import best_round, selection_score
 
     assert selection_score([{"reward": 10.0}, {"reward": 20.0}, {"reward": 0.0}]) == 10.0
     with pytest.raises(ValueError):
@@ -117,7 +118,7 @@ def test_selection_score_and_best_round_known_answers():
 
 
 def test_top_rounds_known_answers():
-    from edgedrive.train.ppo import top_rounds
+    from edgedrive.train.ppo_eval import top_rounds
 
     rounds = [{"iteration": 12, "completed": 3, "reward": 5.0}, {"iteration": 24, "completed": 5, "reward": 1.0},
               {"iteration": 36, "completed": 3, "reward": 9.0}, {"iteration": 48, "completed": 3, "reward": 5.0},

@@ -113,7 +113,7 @@ def run_sb3(cfg: Config) -> dict[str, float]:
 
     threads = torch.get_num_threads()
     cpu0, t0 = _cpu_seconds(), time.perf_counter()
-    # distinct seeded worker envs (ours are seeded by TorchRL's set_seed, edgedrive.train.ppo.make_collector; the
+    # distinct seeded worker envs (ours are seeded by TorchRL's set_seed, edgedrive.train.ppo_setup.make_collector; the
     # throughput comparison does not need the same episodes), and TorchRL's start method: spawned workers
     # are this process's children, so their CPU time counts in cpu_share (forkserver's would not)
     venv = SubprocVecEnv(

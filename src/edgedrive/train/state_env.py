@@ -1,7 +1,7 @@
 """The agent's view of the driving env as a gymnasium env: ``DriveEnv``'s pixels + nav → the 100-d state
 (clip(VAE mean latent) ++ nav / scale), encoded with the frozen VAE inside the env's own process.
 
-One wrapper for both trainers: TorchRL's collector workers (``edgedrive.train.ppo``) and stable-baselines3's
+One wrapper for both trainers: TorchRL's collector workers (``edgedrive.train.ppo_setup``) and stable-baselines3's
 ``SubprocVecEnv`` workers (``edgedrive.bench.sb3``) build exactly this env, so the frames/s comparison
 is between the two PPO implementations, not between two environments. Pixels never leave the worker:
 only the 100-d state crosses a process boundary.
