@@ -5,6 +5,8 @@ stages:
     cmd: python pipeline/collect.py
     deps:
       - pipeline/collect.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/train/collect.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/sim
@@ -21,9 +23,13 @@ stages:
     cmd: python pipeline/train_vae.py
     deps:
       - pipeline/train_vae.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/train/vae.py
       - src/edgedrive/train/class_weights.py
-      - src/edgedrive/sim/palette.py
+      - src/edgedrive/train/model_files.py
+      - src/edgedrive/train/shards.py
+      - src/edgedrive/sim
       - ${paths.frames}
     params:
       - vae
@@ -42,10 +48,9 @@ stages:
     cmd: python pipeline/train_ppo.py
     deps:
       - pipeline/train_ppo.py
-      - src/edgedrive/train/ppo.py
-      - src/edgedrive/train/agent.py
-      - src/edgedrive/train/rl_math.py
-      - src/edgedrive/train/state_env.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
+      - src/edgedrive/train
       - src/edgedrive/sim
       - ${paths.vae}
     params:
@@ -69,11 +74,12 @@ stages:
     cmd: python pipeline/export.py
     deps:
       - pipeline/export.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
+      - src/edgedrive/train
+      - src/edgedrive/sim
       - src/edgedrive/deploy/export.py
       - src/edgedrive/deploy/bundle.py
-      - src/edgedrive/train/agent.py
-      - src/edgedrive/train/vae.py
-      - src/edgedrive/train/ppo.py
       - ${paths.vae}
       - ${paths.policy}
       - ${paths.frames}
@@ -89,10 +95,13 @@ stages:
     cmd: python pipeline/generate_dataset.py
     deps:
       - pipeline/generate_dataset.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/deploy/dataset.py
-      - src/edgedrive/sim/episodes.py
-      - src/edgedrive/edge/models.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/sim
+      - src/edgedrive/edge
       - ${paths.onnx}/fp32
     params:
       - env
@@ -107,15 +116,12 @@ stages:
     cmd: python pipeline/quantize.py
     deps:
       - pipeline/quantize.py
-      - src/edgedrive/deploy/quantize.py
-      - src/edgedrive/deploy/mixed_precision.py
-      - src/edgedrive/deploy/dataset.py
-      - src/edgedrive/sim/episodes.py
-      - src/edgedrive/edge/models.py
-      - src/edgedrive/deploy/export.py
-      - src/edgedrive/deploy/bundle.py
-      - src/edgedrive/core/stats.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
+      - src/edgedrive/deploy
+      - src/edgedrive/train
       - src/edgedrive/sim
+      - src/edgedrive/edge
       - ${paths.onnx}/fp32
       - ${paths.frames}
     params:
@@ -135,16 +141,33 @@ stages:
     cmd: python pipeline/edge_eval.py
     deps:
       - pipeline/edge_eval.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/edge_eval.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/deploy/dataset.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/rootfs.py
+      - src/edgedrive/pi/runtimes.py
+      - src/edgedrive/pi/containers.py
       - src/edgedrive/edge
+      - src/edgedrive/sim
       - docker/edge-requirements.txt
       - ${paths.onnx}/fp32
       - ${paths.onnx}/fp16
       - ${paths.onnx}/int8
       - ${paths.dataset}
     params:
-      - edge
+      - edge.runtime
+      - edge.host
+      - edge.qemu_cpu
+      - edge.debian_suite
+      - edge.threads
+      - edge.latency_repeats
+      - edge.latency_frames
+      - edge.container_engine
+      - edge.image
     metrics:
       - ${paths.metrics}/edge_eval.json:
           cache: false
@@ -153,13 +176,22 @@ stages:
     cmd: python pipeline/edge_count.py
     deps:
       - pipeline/edge_count.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/edge_count.py
       - src/edgedrive/pi/insn_count.py
       - src/edgedrive/pi/insn_guest.py
       - src/edgedrive/pi/insn_plugin.c
       - src/edgedrive/pi/pi4_estimate.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/rootfs.py
+      - src/edgedrive/pi/runtimes.py
+      - src/edgedrive/pi/containers.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/deploy/dataset.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/edge
+      - src/edgedrive/sim
       - docker/edge-requirements.txt
       - ${paths.onnx}/fp32
       - ${paths.onnx}/fp16
@@ -177,9 +209,15 @@ stages:
     cmd: python pipeline/pil.py
     deps:
       - pipeline/pil.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/pil.py
-      - src/edgedrive/sim/episodes.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/rootfs.py
+      - src/edgedrive/pi/runtimes.py
+      - src/edgedrive/pi/containers.py
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -188,8 +226,26 @@ stages:
       - ${paths.metrics}/generate_dataset.json
     params:
       - env
-      - edge
-      - pil
+      - edge.runtime
+      - edge.host
+      - edge.port
+      - edge.qemu_cpu
+      - edge.debian_suite
+      - edge.connect_timeout_s
+      - edge.reply_timeout_s
+      - edge.threads
+      - edge.container_engine
+      - edge.image
+      - edge.key_file
+      - pil.precision
+      - pil.mode
+      - pil.episodes
+      - pil.deterministic
+      - pil.sigma
+      - pil.seed
+      - pil.realtime_hz
+      - pil.safe_after_ms
+      - pil.abort_after_s
       - dataset.seed
     metrics:
       - ${paths.metrics}/pil.json:
@@ -199,9 +255,16 @@ stages:
     cmd: python pipeline/pil_realtime.py
     deps:
       - pipeline/pil_realtime.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/pil_realtime.py
       - src/edgedrive/evaluate/pil.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/rootfs.py
+      - src/edgedrive/pi/runtimes.py
+      - src/edgedrive/pi/containers.py
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -211,7 +274,17 @@ stages:
       - ${paths.metrics}/pil.json
     params:
       - env
-      - edge
+      - edge.runtime
+      - edge.host
+      - edge.port
+      - edge.qemu_cpu
+      - edge.debian_suite
+      - edge.connect_timeout_s
+      - edge.reply_timeout_s
+      - edge.threads
+      - edge.container_engine
+      - edge.image
+      - edge.key_file
       - pil
       - dataset.seed
     outs:
@@ -225,11 +298,17 @@ stages:
     cmd: python pipeline/gate.py
     deps:
       - pipeline/gate.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/gates.py
+      - src/edgedrive/evaluate/gate_stage.py
       - src/edgedrive/evaluate/figures.py
       - src/edgedrive/evaluate/registry.py
       - src/edgedrive/evaluate/policy_pyfunc.py
-      - src/edgedrive/edge/models.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/deploy/bundle_signing.py
+      - src/edgedrive/train/shards.py
+      - src/edgedrive/edge
       - ${paths.metrics}/edge_eval.json
       - ${paths.metrics}/edge_count.json
       - ${paths.metrics}/pil.json
@@ -250,6 +329,8 @@ stages:
     cmd: python pipeline/report.py
     deps:
       - pipeline/report.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/evaluate/results.py
       - src/edgedrive/pi/pi4_estimate.py
       - ${paths.metrics}/train_vae.json

@@ -15,14 +15,13 @@ stages:
       cmd: python pipeline/train_seed.py ${item}
       deps:
         - pipeline/train_seed.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
-        - src/edgedrive/train/ppo.py
-        - src/edgedrive/train/agent.py
-        - src/edgedrive/train/rl_math.py
-        - src/edgedrive/train/state_env.py
+        - src/edgedrive/train
+        - src/edgedrive/sim
         - src/edgedrive/deploy/export.py
         - src/edgedrive/deploy/bundle.py
-        - src/edgedrive/sim
         - ${paths.vae}
         - ${paths.frames}
       params:
@@ -54,11 +53,15 @@ stages:
       cmd: python pipeline/seed_stage.py generate_dataset ${item}
       deps:
         - pipeline/seed_stage.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
-        - src/edgedrive/deploy/dataset.py
-        - src/edgedrive/sim/episodes.py
-        - src/edgedrive/edge/models.py
+        - src/edgedrive/train
         - src/edgedrive/sim
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
+        - src/edgedrive/deploy/dataset.py
+        - src/edgedrive/edge
         - ${paths.seeds}/${item}/model/onnx/fp32
       params:
         - env
@@ -76,16 +79,15 @@ stages:
       cmd: python pipeline/seed_stage.py quantize ${item}
       deps:
         - pipeline/seed_stage.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
-        - src/edgedrive/deploy/quantize.py
-        - src/edgedrive/deploy/mixed_precision.py
-        - src/edgedrive/deploy/dataset.py
-        - src/edgedrive/sim/episodes.py
-        - src/edgedrive/edge/models.py
+        - src/edgedrive/train
+        - src/edgedrive/sim
         - src/edgedrive/deploy/export.py
         - src/edgedrive/deploy/bundle.py
-        - src/edgedrive/core/stats.py
-        - src/edgedrive/sim
+        - src/edgedrive/deploy
+        - src/edgedrive/edge
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.frames}
       params:
@@ -108,9 +110,19 @@ stages:
       cmd: python pipeline/seed_stage.py edge_eval ${item}
       deps:
         - pipeline/seed_stage.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
+        - src/edgedrive/train
+        - src/edgedrive/sim
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
         - src/edgedrive/evaluate/edge_eval.py
+        - src/edgedrive/deploy/dataset.py
         - src/edgedrive/pi/emulator.py
+        - src/edgedrive/pi/rootfs.py
+        - src/edgedrive/pi/runtimes.py
+        - src/edgedrive/pi/containers.py
         - src/edgedrive/edge
         - docker/edge-requirements.txt
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -118,7 +130,15 @@ stages:
         - ${paths.seeds}/${item}/model/onnx/int8
         - ${paths.seeds}/${item}/data/eval
       params:
-        - edge
+        - edge.runtime
+        - edge.host
+        - edge.qemu_cpu
+        - edge.debian_suite
+        - edge.threads
+        - edge.latency_repeats
+        - edge.latency_frames
+        - edge.container_engine
+        - edge.image
       metrics:
         - ${paths.seeds}/${item}/metrics/edge_eval.json:
             cache: false
@@ -130,13 +150,23 @@ stages:
       cmd: python pipeline/edge_count_seed.py ${item}
       deps:
         - pipeline/edge_count_seed.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
+        - src/edgedrive/train
+        - src/edgedrive/sim
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
         - src/edgedrive/evaluate/edge_count.py
         - src/edgedrive/pi/insn_count.py
         - src/edgedrive/pi/insn_guest.py
         - src/edgedrive/pi/insn_plugin.c
         - src/edgedrive/pi/pi4_estimate.py
         - src/edgedrive/pi/emulator.py
+        - src/edgedrive/pi/rootfs.py
+        - src/edgedrive/pi/runtimes.py
+        - src/edgedrive/pi/containers.py
+        - src/edgedrive/deploy/dataset.py
         - src/edgedrive/edge
         - docker/edge-requirements.txt
         - ${paths.seeds}/${item}/model/onnx/fp32
@@ -158,20 +188,45 @@ stages:
       cmd: python pipeline/seed_stage.py pil ${item}
       deps:
         - pipeline/seed_stage.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
-        - src/edgedrive/evaluate/pil.py
-        - src/edgedrive/sim/episodes.py
-        - src/edgedrive/pi/emulator.py
-        - src/edgedrive/edge
+        - src/edgedrive/train
         - src/edgedrive/sim
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
+        - src/edgedrive/evaluate/pil.py
+        - src/edgedrive/pi/emulator.py
+        - src/edgedrive/pi/rootfs.py
+        - src/edgedrive/pi/runtimes.py
+        - src/edgedrive/pi/containers.py
+        - src/edgedrive/edge
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.seeds}/${item}/model/onnx/fp16
         - ${paths.seeds}/${item}/model/onnx/int8
         - ${paths.seeds}/${item}/metrics/generate_dataset.json
       params:
         - env
-        - edge
-        - pil
+        - edge.runtime
+        - edge.host
+        - edge.port
+        - edge.qemu_cpu
+        - edge.debian_suite
+        - edge.connect_timeout_s
+        - edge.reply_timeout_s
+        - edge.threads
+        - edge.container_engine
+        - edge.image
+        - edge.key_file
+        - pil.precision
+        - pil.mode
+        - pil.episodes
+        - pil.deterministic
+        - pil.sigma
+        - pil.seed
+        - pil.realtime_hz
+        - pil.safe_after_ms
+        - pil.abort_after_s
         - dataset.seed
       metrics:
         - ${paths.seeds}/${item}/metrics/pil.json:
@@ -184,10 +239,20 @@ stages:
       cmd: python pipeline/seed_stage.py gate ${item}
       deps:
         - pipeline/seed_stage.py
+        - src/edgedrive/__init__.py
+        - src/edgedrive/core
         - src/edgedrive/studies/seeds.py
+        - src/edgedrive/train
+        - src/edgedrive/sim
+        - src/edgedrive/deploy/export.py
+        - src/edgedrive/deploy/bundle.py
         - src/edgedrive/evaluate/gates.py
+        - src/edgedrive/evaluate/gate_stage.py
         - src/edgedrive/evaluate/figures.py
         - src/edgedrive/evaluate/registry.py
+        - src/edgedrive/evaluate/policy_pyfunc.py
+        - src/edgedrive/deploy/bundle_signing.py
+        - src/edgedrive/edge
         - ${paths.seeds}/${item}/metrics/edge_eval.json
         - ${paths.seeds}/${item}/metrics/edge_count.json
         - ${paths.seeds}/${item}/metrics/pil.json
@@ -206,7 +271,13 @@ stages:
     cmd: python pipeline/seeds_table.py
     deps:
       - pipeline/seeds_table.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
       - src/edgedrive/studies/seeds.py
+      - src/edgedrive/train
+      - src/edgedrive/sim
+      - src/edgedrive/deploy/export.py
+      - src/edgedrive/deploy/bundle.py
       - ${paths.metrics}/generate_dataset.json
       - ${paths.metrics}/quantize.json
       - ${paths.metrics}/edge_eval.json

@@ -43,7 +43,7 @@ def make_smoke_repo(repo: Path) -> Path:
     """A copy of the project's pipeline files in ``repo`` with params.yaml composed for experiment=smoke,
     git and DVC initialised, not yet reproduced."""
     repo.mkdir(parents=True, exist_ok=True)
-    for name in ("dvc.yaml", "pipeline", "conf", "docker"):
+    for name in ("dvc.yaml", ".dvcignore", "pipeline", "conf", "docker"):
         src = ROOT / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, repo / name)
     shutil.copytree(ROOT / "src", repo / "src")  # stage deps (code) are paths inside the repo

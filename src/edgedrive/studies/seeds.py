@@ -6,7 +6,7 @@ lucky seed?
 stages run on that seed's files (:func:`seed_config` moves every path a stage writes under
 ``<paths.seeds>/<seed>/``): ``generate_dataset`` (the same episode seeds and σ), ``quantize`` (the
 mixed-precision search on that seed's policy), ``edge_eval`` and ``pil`` on the emulated Pi, and the
-gates (:func:`edgedrive.evaluate.gates.study_gate_stage`: verdicts recorded, nothing registered).
+gates (:func:`edgedrive.evaluate.gate_stage.study_gate_stage`: verdicts recorded, nothing registered).
 ``seeds_table`` puts every seed side by side with ``ppo.seed``'s own main-pipeline results: per seed
 the completions, collisions, the episode means of distance, reward, speed and lane offset, the INT8
 action-mean RMSE on the (emulated) edge, the layers INT8 kept float, the PIL distance ratio and the gates
@@ -19,6 +19,7 @@ Run with ``dvc repro seeds/dvc.yaml`` (after, or together with, the main pipelin
 from __future__ import annotations
 
 import copy
+import importlib
 import csv
 import json
 import logging
@@ -52,8 +53,15 @@ LABELS = {
 }
 FORMATS = {"completed": "{:.0f}", "collisions": "{:.0f}", "int8_rmse": "{:.5f}", "int8_float_layers": "{:.0f}",
            "distance_ratio": "{:.4f}", "gates_passed": "{:.0f}"}
-SEED_STAGES = ("generate_dataset", "quantize", "edge_eval", "pil", "gate")
-"""The main pipeline's stages that seeds/dvc.yaml runs again on each extra seed's files."""
+SEED_STAGES = {
+    "generate_dataset": "edgedrive.deploy.dataset:generate_dataset_stage",
+    "quantize": "edgedrive.deploy.quantize:quantize_stage",
+    "edge_eval": "edgedrive.evaluate.edge_eval:edge_eval_stage",
+    "pil": "edgedrive.evaluate.pil:pil_stage",
+    "gate": "edgedrive.evaluate.gate_stage:study_gate_stage",
+}
+"""The main pipeline's stages that seeds/dvc.yaml runs again on each extra seed's files, by name: each
+is imported only by its own seed stage, so a seed stage's code is its stage's (what dvc.yaml hashes)."""
 
 
 def seed_dir(cfg: Config, seed: int) -> Path:
@@ -145,19 +153,12 @@ def train_seed_stage(cfg: Config, seed: int) -> None:
         atomic.write_json(Path(scfg.paths.metrics) / "export.json", export_fp32(scfg))
 
 
-def seed_stage(stage: str, cfg: Config, seed: int) -> None:
-    """DVC stage ``<stage>_seed@<seed>``: the main pipeline's ``stage`` on the seed's files."""
-    from edgedrive.deploy.dataset import generate_dataset_stage
-    from edgedrive.evaluate.edge_eval import edge_eval_stage
-    from edgedrive.evaluate.gates import study_gate_stage
-    from edgedrive.evaluate.pil import pil_stage
-    from edgedrive.deploy.quantize import quantize_stage
-
-    stages = {"generate_dataset": generate_dataset_stage, "quantize": quantize_stage, "edge_eval": edge_eval_stage,
-              "pil": pil_stage, "gate": study_gate_stage}
-    if stage not in stages:
+def seed_stage_function(stage: str):
+    """The main pipeline's stage function ``stage`` (one of SEED_STAGES), imported."""
+    if stage not in SEED_STAGES:
         raise ConfigError(f"no seed stage {stage!r}: one of {', '.join(SEED_STAGES)}")
-    stages[stage](seed_config(cfg, seed))
+    module, name = SEED_STAGES[stage].split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def _metrics(path: Path, seed: int, stage: str) -> dict:
@@ -189,7 +190,7 @@ def read_rows(cfg: Config) -> dict[int, dict[str, float]]:
 
 def read_curves(cfg: Config) -> dict[str, list[dict]]:
     """Every seed's per-iteration rows (train_ppo's CSV), empty and NaN cells left out."""
-    from edgedrive.train.ppo import CSV_COLUMNS
+    from edgedrive.train.ppo_report import CSV_COLUMNS
 
     csvs = {cfg.ppo.seed: Path(cfg.paths.plots) / "train_ppo" / "iterations.csv"}
     csvs.update({s: seed_dir(cfg, s) / "plots" / "train_ppo" / "iterations.csv" for s in cfg.seeds.extra})
@@ -208,7 +209,7 @@ def read_curves(cfg: Config) -> dict[str, list[dict]]:
 
 def seeds_table_stage(cfg: Config) -> None:
     """DVC stage ``seeds_table``."""
-    from edgedrive.train.ppo import plot_curves
+    from edgedrive.train.ppo_report import plot_curves
 
     rows = read_rows(cfg)
     summary = across_seeds(rows)
