@@ -1,7 +1,12 @@
 """The team stack for real, on this machine (docker/compose.yaml's topology without a Docker engine): a
 PostgreSQL server (Debian's), an ``mlflow server`` on it with proxied artifact storage, and the smoke
 pipeline logging to that server through MLFLOW_TRACKING_URI. Checks that the runs, their artifacts and
-the registered model versions arrived, and that they live in the server's stores, not the repository."""
+the registered model versions arrived, and that they live in the server's stores, not the repository.
+
+The pipeline here is a copy of the session's reproduced smoke pipeline (its local store removed) with
+two stages forced again: train_vae (a run with an image artifact) and gate (three registered versions,
+nested under the gate run). Every stage logs through the same ``tracking`` code, which test_pipeline.py
+checks stage by stage against the embedded store."""
 
 from __future__ import annotations
 
@@ -17,12 +22,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import _run, make_smoke_repo
+from conftest import _run
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("collect", "train_vae", "train_ppo", "generate_dataset", "export", "quantize", "edge_eval", "edge_count",
-          "pil", "pil_realtime", "gate")
+STAGES = ("train_vae", "gate")
 
 
 def _free_port() -> int:
@@ -113,12 +117,15 @@ def mlflow_server(postgres, tmp_path_factory):
         proc.wait(timeout=30)
 
 
-def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow_server, postgres, tmp_path):
+def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow_server, postgres, smoke_repo, tmp_path):
     import mlflow
 
-    repo = make_smoke_repo(tmp_path / "repo")
+    repo = tmp_path / "repo"
+    shutil.copytree(smoke_repo, repo, symlinks=True)
+    shutil.rmtree(repo / "mlruns", ignore_errors=True)
+    (repo / "mlflow.db").unlink(missing_ok=True)
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_server["uri"]}
-    proc = _run([sys.executable, "-m", "dvc", "repro"], cwd=repo, env=env, timeout=1200)
+    proc = _run([sys.executable, "-m", "dvc", "repro", "-f", "-s", *STAGES], cwd=repo, env=env, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
     client = mlflow.MlflowClient(tracking_uri=mlflow_server["uri"])
