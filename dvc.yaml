@@ -182,6 +182,7 @@ stages:
       - src/edgedrive/pi/insn_count.py
       - src/edgedrive/pi/insn_guest.py
       - src/edgedrive/pi/insn_plugin.c
+      - src/edgedrive/pi/qemu_plugin_v1.h
       - src/edgedrive/pi/pi4_estimate.py
       - src/edgedrive/pi/emulator.py
       - src/edgedrive/pi/rootfs.py

@@ -41,6 +41,8 @@ if TYPE_CHECKING:
     from edgedrive.core.config import EdgeConfig
 
 PLUGIN_SOURCE = Path(__file__).with_name("insn_plugin.c")
+PLUGIN_HEADER = Path(__file__).with_name("qemu_plugin_v1.h")
+"""The plugin API declarations both plugins include (part of every plugin's cache key)."""
 CFLAGS = ("-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wextra", "-Werror")
 QEMU = "qemu-aarch64"  # Debian bookworm's qemu-user: dynamic, with -plugin
 MARK = 0x4544474500000000  # the plugin's EDGEDRIVE_MARK
@@ -101,7 +103,7 @@ def parse_counts(text: str) -> Counts:
 
 
 def plugin_key(source: bytes, compiler: str) -> str:
-    """The plugin's cache key: its source, the flags and the compiler's version."""
+    """The plugin's cache key: its source (with the header it includes), the flags and the compiler's version."""
     h = hashlib.sha256()
     for part in (source, " ".join(CFLAGS).encode(), compiler.encode()):
         h.update(len(part).to_bytes(8, "little"))
@@ -117,7 +119,7 @@ def build_plugin(cache: Path, source: Path = PLUGIN_SOURCE) -> Path:
         raise CountError("gcc not found: the instruction counter's qemu plugin is built with it "
                          "(scripts/dev installs it)")
     version = subprocess.run([gcc, "--version"], capture_output=True, text=True, check=True).stdout
-    out_dir = Path(cache) / f"qemu-insn-plugin-{plugin_key(source.read_bytes(), version.splitlines()[0])}"
+    out_dir = Path(cache) / f"qemu-insn-plugin-{plugin_key(source.read_bytes() + PLUGIN_HEADER.read_bytes(), version.splitlines()[0])}"
     so = out_dir / "libinsncount.so"
     if so.is_file():
         return so

@@ -3,8 +3,7 @@
  * program sets, so that an inference's cost is a count that the host's load cannot move.
  *
  * Built against qemu's plugin API version 1 (qemu 7.2, Debian bookworm's dynamic qemu-user), which
- * Debian ships without qemu-plugin.h: the few declarations used are written out below, with the
- * signatures of qemu 7.2's include/qemu/qemu-plugin.h.
+ * Debian ships without qemu-plugin.h: the declarations used are in qemu_plugin_v1.h.
  *
  * Markers: the guest calls lseek(-1, EDGEDRIVE_MARK | (tag << 1) | end, SEEK_SET); the kernel answers
  * EBADF and nothing else happens. end = 0 opens region `tag`, end = 1 closes it and records the
@@ -22,45 +21,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-typedef uint64_t qemu_plugin_id_t;
+#include "qemu_plugin_v1.h"
 
-typedef struct qemu_info_t {
-    const char *target_name;
-    struct {
-        int min;
-        int cur;
-    } version;
-    bool system_emulation;
-    union {
-        struct {
-            int smp_vcpus;
-            int max_vcpus;
-        } system;
-    };
-} qemu_info_t;
-
-struct qemu_plugin_tb;
-enum qemu_plugin_op { QEMU_PLUGIN_INLINE_ADD_U64 };
-
-typedef void (*qemu_plugin_udata_cb_t)(qemu_plugin_id_t id, void *userdata);
-typedef void (*qemu_plugin_vcpu_tb_trans_cb_t)(qemu_plugin_id_t id, struct qemu_plugin_tb *tb);
-typedef void (*qemu_plugin_vcpu_syscall_cb_t)(qemu_plugin_id_t id, unsigned int vcpu_index, int64_t num,
-                                              uint64_t a1, uint64_t a2, uint64_t a3, uint64_t a4,
-                                              uint64_t a5, uint64_t a6, uint64_t a7, uint64_t a8);
-
-void qemu_plugin_register_vcpu_tb_trans_cb(qemu_plugin_id_t id, qemu_plugin_vcpu_tb_trans_cb_t cb);
-void qemu_plugin_register_vcpu_tb_exec_inline(struct qemu_plugin_tb *tb, enum qemu_plugin_op op, void *ptr,
-                                              uint64_t imm);
-size_t qemu_plugin_tb_n_insns(const struct qemu_plugin_tb *tb);
-void qemu_plugin_register_vcpu_syscall_cb(qemu_plugin_id_t id, qemu_plugin_vcpu_syscall_cb_t cb);
-void qemu_plugin_register_atexit_cb(qemu_plugin_id_t id, qemu_plugin_udata_cb_t cb, void *userdata);
-
-#define EXPORT __attribute__((visibility("default")))
 EXPORT int qemu_plugin_version = 1;
 
-#define AARCH64_LSEEK 62
-#define EDGEDRIVE_MARK 0x4544474500000000ULL /* "EDGE" in the high half; the offset stays positive */
-#define MARK_MASK 0xffffffff00000000ULL
 #define MAX_TAGS 256
 
 static uint64_t insns;
