@@ -280,7 +280,7 @@ def test_sign_bundle_writes_a_mac_the_edge_accepts_and_never_prints_the_key(tmp_
     assert key.hex() not in "".join(capsys.readouterr())
 
 
-@pytest.mark.parametrize("damage", ["changed file", "missing file", "no manifest"])
+@pytest.mark.parametrize("damage", ["changed file", "missing file", "no manifest", "symlinked manifest"])
 def test_sign_bundle_refuses_a_bundle_whose_files_do_not_match(tmp_path, capsys, damage):
     from edgedrive.__main__ import main
 
@@ -292,11 +292,15 @@ def test_sign_bundle_refuses_a_bundle_whose_files_do_not_match(tmp_path, capsys,
         (directory / "actor.onnx").write_bytes(bytes(data))
     elif damage == "missing file":
         (directory / "encoder.onnx").unlink()
-    else:
+    elif damage == "no manifest":
         (directory / "manifest.json").unlink()
+    else:  # the MAC would sign what the link points at, a file the edge (which refuses links) never reads
+        (directory / "manifest.json").rename(tmp_path / "elsewhere.json")
+        (directory / "manifest.json").symlink_to(tmp_path / "elsewhere.json")
     assert main(["sign-bundle", str(directory), "--key-file", str(key_file)]) == 1
     out, err = capsys.readouterr()
-    assert {"changed file": "actor.onnx", "missing file": "encoder.onnx", "no manifest": "manifest.json"}[damage] in err
+    assert {"changed file": "actor.onnx", "missing file": "encoder.onnx", "no manifest": "manifest.json",
+            "symlinked manifest": "manifest.json is a symbolic link"}[damage] in err
     assert not (directory / auth.MANIFEST_MAC).exists()
     assert auth.load_key(key_file).hex() not in out + err
 

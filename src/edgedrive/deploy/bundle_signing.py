@@ -15,6 +15,8 @@ from pathlib import Path
 from edgedrive.core import atomic
 from edgedrive.deploy import bundle
 from edgedrive.edge import auth
+from edgedrive.edge.files import FileTooLarge, NotRegularFile, is_symlink_refusal, read_regular_file
+from edgedrive.edge.models import MAX_MANIFEST_BYTES
 from edgedrive.core.stage import StageError
 
 
@@ -54,9 +56,17 @@ def sign_bundle(directory: str | Path, key_file: str | Path, out: str | Path | N
 
 
 def _read_manifest(path: Path) -> bytes:
+    """The manifest's bytes as the edge will read them (a regular file, not followed through a link)."""
     try:
-        return path.read_bytes()
+        return read_regular_file(path, MAX_MANIFEST_BYTES)
     except FileNotFoundError:
         raise StageError(f"bundle manifest not found: {path} (run the export / quantize stage)") from None
-    except IsADirectoryError:
-        raise StageError(f"bundle manifest {path} is a directory") from None
+    except NotRegularFile as exc:
+        raise StageError(f"bundle manifest {path} is {exc.kind}") from None
+    except FileTooLarge:
+        raise StageError(f"bundle manifest {path} is over {MAX_MANIFEST_BYTES} bytes") from None
+    except OSError as exc:
+        if is_symlink_refusal(exc):
+            raise StageError(f"bundle manifest {path} is a symbolic link: refused, the edge would refuse it too "
+                             "(sign a copy; with DVC, cache.type copy)") from None
+        raise StageError(f"bundle manifest {path}: {exc.strerror}") from None

@@ -39,7 +39,6 @@ secret), it does not hide traffic timing, and anyone holding the key file is tru
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import hmac
 import json
@@ -49,6 +48,7 @@ import stat
 from pathlib import Path
 
 from edgedrive.edge import protocol as p
+from edgedrive.edge.files import FileTooLarge, NotRegularFile, is_symlink_refusal, read_regular_file
 
 SCHEME = "hmac-sha256-v1"
 KEY_BYTES = 32
@@ -92,26 +92,27 @@ def create_key_file(path: str | os.PathLike) -> Path:
 
 def load_key(path: str | os.PathLike) -> bytes:
     """The 32 key bytes of a key file; KeyFileError names the file and what is wrong with it."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-    except FileNotFoundError:
-        raise KeyFileError(f"key file {path} does not exist") from None
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise KeyFileError(f"key file {path} is a symbolic link: refused (give the file itself)") from None
-        raise KeyFileError(f"key file {path}: {exc.strerror}") from None
-    try:  # fstat before any read: os.fdopen would refuse a directory with a message naming only the fd
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"key file {path} is not a regular file")
+
+    def private(st: os.stat_result) -> None:
         if st.st_mode & 0o077:
             raise KeyFileError(f"key file {path} has mode {stat.S_IMODE(st.st_mode):04o}: group or others may "
                                "read or write it; chmod 600 it")
-        data = os.read(fd, _MAX_KEY_FILE + 1)
-    finally:
-        os.close(fd)
-    text = data.decode("ascii", errors="replace").strip()
-    if len(data) > _MAX_KEY_FILE or len(text) != 2 * KEY_BYTES or any(c not in "0123456789abcdefABCDEF" for c in text):
+
+    data = None
+    try:
+        data = read_regular_file(path, _MAX_KEY_FILE, check=private)
+    except FileNotFoundError:
+        raise KeyFileError(f"key file {path} does not exist") from None
+    except NotRegularFile:
+        raise KeyFileError(f"key file {path} is not a regular file") from None
+    except FileTooLarge:
+        pass  # refused below, as any malformed content
+    except OSError as exc:
+        if is_symlink_refusal(exc):
+            raise KeyFileError(f"key file {path} is a symbolic link: refused (give the file itself)") from None
+        raise KeyFileError(f"key file {path}: {exc.strerror}") from None
+    text = data.decode("ascii", errors="replace").strip() if data is not None else ""
+    if data is None or len(text) != 2 * KEY_BYTES or any(c not in "0123456789abcdefABCDEF" for c in text):
         raise KeyFileError(f"key file {path} must hold one line of {2 * KEY_BYTES} hex digits "
                            f"({KEY_BYTES} bytes; create one with create_key_file)")
     return bytes.fromhex(text)

@@ -15,12 +15,13 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+
+from edgedrive.edge.files import FileTooLarge, NotRegularFile, is_symlink_refusal, read_regular_file
 
 ACTION_DIM = 2
 _CHUNK = 1 << 20
@@ -44,38 +45,24 @@ class ModelFileError(OSError):
     """A model (or manifest) path that is not a regular file of an acceptable size."""
 
 
-_KINDS = {stat.S_IFDIR: "a directory", stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device",
-          stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
-
-
 def read_model_file(path: str | os.PathLike, what: str, max_bytes: int | None = None) -> bytes:
-    """The bytes of ``path``, read once: a regular file only (a symbolic link as its last component,
-    a device, a FIFO or a socket is refused before any byte is read, and opening cannot block), at most
-    ``max_bytes``. FileNotFoundError names the path."""
+    """The bytes of ``path``, read once (:func:`edgedrive.edge.files.read_regular_file`: a regular file
+    only, refused before any byte is read otherwise), at most ``max_bytes``. FileNotFoundError names the
+    path; every other refusal is a ModelFileError naming ``what`` and the path."""
     max_bytes = MAX_MODEL_BYTES if max_bytes is None else max_bytes
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
     try:
-        fd = os.open(path, flags)
+        return read_regular_file(path, max_bytes)
+    except FileTooLarge as exc:
+        if exc.grew:
+            raise ModelFileError(errno.EFBIG, f"{what} {path} grew past the {max_bytes}-byte cap while read") from None
+        raise ModelFileError(errno.EFBIG, f"{what} {path} is {exc.size} bytes, over the {max_bytes}-byte cap") from None
+    except NotRegularFile as exc:
+        raise ModelFileError(errno.EINVAL, f"{what} {path} is {exc.kind}: only regular files are read") from None
     except OSError as exc:
-        if exc.errno == errno.ELOOP:
+        if is_symlink_refusal(exc):
             raise ModelFileError(errno.ELOOP, f"{what} {path} is a symbolic link: refused (serve a copy of the "
                                  "file; with DVC, cache.type copy)") from None
         raise
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):  # checked on the descriptor before any read (a directory, a FIFO)
-            kind = _KINDS.get(stat.S_IFMT(st.st_mode), "not a regular file")
-            raise ModelFileError(errno.EINVAL, f"{what} {path} is {kind}: only regular files are read")
-    except BaseException:
-        os.close(fd)
-        raise
-    with os.fdopen(fd, "rb") as f:
-        if st.st_size > max_bytes:
-            raise ModelFileError(errno.EFBIG, f"{what} {path} is {st.st_size} bytes, over the {max_bytes}-byte cap")
-        data = f.read(max_bytes + 1)
-    if len(data) > max_bytes:
-        raise ModelFileError(errno.EFBIG, f"{what} {path} grew past the {max_bytes}-byte cap while read")
-    return data
 
 
 def sha256_file(path: str | os.PathLike) -> str:

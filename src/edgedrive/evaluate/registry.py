@@ -68,7 +68,7 @@ def signature(manifest: dict):
 
 @contextlib.contextmanager
 def _model_code() -> Iterator[Path]:
-    """The package the registered model imports (edgedrive.edge.models only: numpy and onnxruntime),
+    """The package the registered model imports (edgedrive.edge.models and edgedrive.edge.files: numpy and onnxruntime),
     laid out for MLflow's ``code_paths``."""
     src = SRC_DIR / "edgedrive"
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,7 +76,8 @@ def _model_code() -> Iterator[Path]:
         (pkg / "edge").mkdir(parents=True)
         (pkg / "__init__.py").write_text('"""edgedrive\'s edge policy, as a registered MLflow model carries it."""\n')
         (pkg / "edge" / "__init__.py").write_text("")
-        shutil.copy(src / "edge" / "models.py", pkg / "edge" / "models.py")
+        for name in ("models.py", "files.py"):  # models.py and the one module it imports
+            shutil.copy(src / "edge" / name, pkg / "edge" / name)
         yield pkg
 
 
