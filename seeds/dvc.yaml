@@ -197,6 +197,8 @@ stages:
         - src/edgedrive/deploy/export.py
         - src/edgedrive/deploy/bundle.py
         - src/edgedrive/evaluate/pil.py
+        - src/edgedrive/evaluate/pil_client.py
+        - src/edgedrive/evaluate/edge_node.py
         - src/edgedrive/pi/emulator.py
         - src/edgedrive/pi/rootfs.py
         - src/edgedrive/pi/runtimes.py

@@ -17,7 +17,9 @@ import yaml
 from conftest import _run
 from edgedrive.core.config import from_dict
 from edgedrive.edge import auth
-from edgedrive.evaluate.pil import EdgeClient, EdgeNode, EdgeUnreachable, PilFailed, client_for, run_pil
+from edgedrive.evaluate.edge_node import EdgeNode, client_for
+from edgedrive.evaluate.pil import PilFailed, run_pil
+from edgedrive.evaluate.pil_client import EdgeClient, EdgeUnreachable
 
 pytestmark = pytest.mark.slow
 

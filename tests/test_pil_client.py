@@ -28,26 +28,18 @@ from edgedrive.core.config import flatten, from_dict
 from edgedrive.edge import auth
 from edgedrive.edge import protocol as p
 from edgedrive.sim.episodes import EpisodeAborted
+from edgedrive.evaluate.edge_node import GUEST_KEYS, EdgeNode, client_for, link_key
 from edgedrive.evaluate.pil import (
-    GUEST_KEYS,
     SAFE_ACTION,
-    EdgeAuthFailed,
-    EdgeBusy,
-    EdgeClient,
-    EdgeDead,
     EdgeLost,
-    EdgeMismatch,
-    EdgeNode,
     PilFailed,
-    Reply,
-    client_for,
     drive_realtime,
-    link_key,
     median_ms,
     pil_stage,
     run_pil,
     summarise_latency,
 )
+from edgedrive.evaluate.pil_client import EdgeAuthFailed, EdgeBusy, EdgeClient, EdgeDead, EdgeMismatch, Reply
 from edgedrive.sim.env import OUTCOMES
 from edgedrive.core.stage import StageError
 

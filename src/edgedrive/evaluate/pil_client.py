@@ -1,0 +1,268 @@
+"""The PIL client: the host's TCP client of the edge server, speaking ``edge.protocol``.
+
+Each observation is serialised and sent to the edge node, which answers with the action and its own
+compute time. Per step the client records serialisation, round trip and edge compute; communication =
+round trip − edge compute.
+
+The link (``edge.auth``): the client always opens with a HELLO and learns the edge's models from its
+READY. With a key (the default) it first makes the edge prove it holds the same key, and from then on
+every frame both ways is sealed; the served models' hashes must be those of the bundle under
+evaluation. Every reply must arrive whole within ``edge.reply_timeout_s``, answer the request in flight
+and report a compute time inside its round trip; anything else ends the episode (EdgeDead).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import select
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from edgedrive.edge import auth, protocol
+from edgedrive.core.stage import StageError
+
+log = logging.getLogger(__name__)
+
+_CLIENT_INFO = json.dumps({"client": "edgedrive.pil"}, separators=(",", ":"))
+
+
+class EdgeUnreachable(StageError):
+    """The edge node could not be reached within the configured timeout."""
+
+
+class EdgeDead(StageError):
+    """The edge node stopped answering (closed the connection, timed out or sent an error)."""
+
+
+class EdgeBusy(EdgeDead):
+    """The edge is serving another client (ERROR BUSY)."""
+
+
+class EdgeAuthFailed(EdgeDead):
+    """The edge did not prove it holds the key, refused ours, or sent a frame without a valid seal."""
+
+
+class EdgeMismatch(EdgeDead):
+    """The edge serves other models than the bundle under evaluation."""
+
+
+@dataclass
+class Reply:
+    action: np.ndarray
+    mean: np.ndarray | None
+    compute_s: float
+    round_trip_s: float
+
+
+class EdgeClient:
+    """A TCP client of the edge server. ``key``: the shared key (None: an unauthenticated link);
+    ``expected``: READY info values the edge must report (the bundle's ``encoder_sha256`` and
+    ``actor_sha256``). After ``connect()``, ``info`` is the edge's READY info."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float, reply_timeout_s: float, *,
+                 key: bytes | None = None, expected: dict[str, str] | None = None) -> None:
+        self.host, self.port = host, port
+        self.connect_timeout_s, self.reply_timeout_s = connect_timeout_s, reply_timeout_s
+        self._key = key
+        self.expected = dict(expected or {})
+        self.sock: socket.socket | None = None
+        self.session: auth.Session | None = None
+        self.info: dict = {}
+        self.seq = 0
+        self._sent_at: dict[int, float] = {}
+
+    @property
+    def name(self) -> str:
+        return f"edge node {self.host}:{self.port}"
+
+    def connect(self) -> None:
+        """TCP connect, the handshake, the models check; EdgeDead (or a subclass) when any fails."""
+        self.sock = self._open()
+        try:
+            self.info = self._handshake()
+            self._check_models()
+        except BaseException:
+            self.close()
+            raise
+        log.info("%s ready: %s", self.name,
+                 {k: self.info.get(k) for k in ("machine", "auth", "key_id", "encoder_sha256", "actor_sha256")})
+
+    def _open(self) -> socket.socket:
+        deadline = time.monotonic() + self.connect_timeout_s
+        last: Exception | None = None
+        while time.monotonic() < deadline:
+            try:
+                sock = socket.create_connection((self.host, self.port), timeout=max(deadline - time.monotonic(), 0.05))
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.settimeout(self.reply_timeout_s)
+                return sock
+            except OSError as exc:
+                last = exc
+                time.sleep(0.05)
+        raise EdgeUnreachable(
+            f"edge node {self.host}:{self.port} not reachable within {self.connect_timeout_s:g} s: {last}"
+        )
+
+    def _handshake(self) -> dict:
+        """HELLO → READY, or with a key the four frames of ``edge.auth``; the edge's info."""
+        if self._key is None:
+            info = self._info(self._ask_ready(_CLIENT_INFO))
+            if "server_nonce" in info:
+                raise EdgeAuthFailed(f"{self.name} wants an authenticated link: give the client its key (edge.key_file)")
+            return info
+        client_nonce = auth.new_nonce()
+        challenge = self._ask_ready(auth.hello_payload(client_nonce))
+        if self._info(challenge).get("auth") is None:
+            raise EdgeAuthFailed(f"{self.name} answered without authentication (\"auth\": null): is this the edge? "
+                                 "It holds no key (start its server with --key-file); refusing to drive with it")
+        try:
+            server_nonce = auth.parse_nonce(challenge, "server_nonce")
+            session_key = auth.session_key(self._key, client_nonce, server_nonce)
+            auth.check_edge_proof(challenge, session_key)
+        except protocol.AuthFailed as exc:
+            raise EdgeAuthFailed(f"{self.name}: {exc}: is this the edge, and does it hold the key of edge.key_file? "
+                                 "Refusing to drive with it") from None
+        self.session = auth.Session(session_key, "client")
+        return self._info(self._ask_ready(_CLIENT_INFO))
+
+    def _ask_ready(self, text: str) -> str:
+        self.seq += 1
+        self._write(self._sealed(protocol.encode_hello(self.seq, text)))
+        frame, _ = self._read_reply("READY")
+        try:
+            return protocol.decode_ready(frame)[1]
+        except protocol.ProtocolError as exc:
+            raise EdgeDead(f"{self.name} answered HELLO with a bad READY: {exc}") from None
+
+    def _info(self, text: str) -> dict:
+        try:
+            info = json.loads(text)
+        except ValueError:
+            info = None
+        if not isinstance(info, dict):
+            raise EdgeDead(f"{self.name}: its READY is not a JSON object: {text[:200]!r}")
+        return info
+
+    def _check_models(self) -> None:
+        wrong = [f"{k} {self.info.get(k)} on the edge, {v} in the bundle" for k, v in self.expected.items()
+                 if self.info.get(k) != v]
+        if wrong:
+            raise EdgeMismatch(f"{self.name} serves other models than the bundle under evaluation: " + "; ".join(wrong))
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def __enter__(self) -> "EdgeClient":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- frames --------------------------------------------------------------------------------
+    def _sealed(self, frame: bytes) -> bytes:
+        return self.session.seal(frame) if self.session is not None else frame
+
+    def _write(self, frame: bytes) -> None:
+        assert self.sock is not None, "connect() first"
+        try:
+            self.sock.settimeout(self.reply_timeout_s)
+            self.sock.sendall(frame)
+        except OSError as exc:
+            raise EdgeDead(f"{self.name}: send failed: {exc}") from None
+
+    def _read_reply(self, what: str, timeout_s: float | None = None) -> tuple[protocol.Frame, float]:
+        """The next frame, whole within the timeout (however its bytes trickle in) and opened; an ERROR
+        reply raises. Returns the frame and when it was fully received (time.perf_counter)."""
+        assert self.sock is not None, "connect() first"
+        timeout = self.reply_timeout_s if timeout_s is None else timeout_s
+        try:
+            frame = protocol.read_frame(self.sock, deadline=time.monotonic() + timeout)
+        except TimeoutError as exc:
+            raise EdgeDead(f"{self.name}: no whole {what} within {timeout:g} s ({exc})") from None
+        except OSError as exc:  # ConnectionClosed included
+            raise EdgeDead(f"{self.name} closed the connection mid-{what}: {exc}") from None
+        except protocol.ProtocolError as exc:
+            raise EdgeDead(f"{self.name} sent a malformed {what}: {exc}") from None
+        received = time.perf_counter()
+        if frame is None:
+            raise EdgeDead(f"{self.name} closed the connection")
+        if self.session is not None:
+            if frame.header.msg_type == protocol.MessageType.ERROR and not frame.header.flags & protocol.FLAG_MAC:
+                raise self._error_reply(frame, sealed=False)
+            try:
+                frame = self.session.open(frame)
+            except protocol.AuthFailed as exc:
+                raise EdgeAuthFailed(f"{self.name}: {exc}: is this the edge? Refusing its reply") from None
+        if frame.header.msg_type == protocol.MessageType.ERROR:
+            raise self._error_reply(frame)
+        return frame, received
+
+    def _error_reply(self, frame: protocol.Frame, sealed: bool = True) -> EdgeDead:
+        """The exception an ERROR reply means; a malformed one is EdgeDead too, never a protocol error."""
+        try:
+            seq, code, message = protocol.decode_error(frame)
+        except protocol.ProtocolError as exc:
+            return EdgeDead(f"{self.name} sent a malformed ERROR reply: {exc}")
+        name = code.name if isinstance(code, protocol.ErrorCode) else str(code)
+        if code == protocol.ErrorCode.BUSY:
+            return EdgeBusy(f"{self.name}: edge busy with another client ({message}); is another run using it?")
+        if code == protocol.ErrorCode.AUTH_FAILED:
+            return EdgeAuthFailed(f"{self.name} refused the link ({name}: {message}): does it hold the key of "
+                                  "edge.key_file (and the client one at all)?")
+        if not sealed:
+            return EdgeAuthFailed(f"{self.name} sent an unsealed ERROR after the handshake ({name}: {message!r}, "
+                                  "not authenticated): is this the edge?")
+        return EdgeDead(f"{self.name} answered seq {seq} with error {name}: {message}")
+
+    # ---- one request ---------------------------------------------------------------------------
+    def send(self, pixels: np.ndarray, nav: np.ndarray) -> tuple[int, float]:
+        """Serialise (and seal) and send one observation; return (seq, serialisation seconds)."""
+        self.seq += 1
+        start = time.perf_counter()
+        frame = self._sealed(protocol.encode_observation(self.seq, pixels, nav))
+        serialised = time.perf_counter()
+        self._write(frame)
+        self._sent_at[self.seq] = serialised
+        return self.seq, serialised - start
+
+    def ready(self, timeout_s: float) -> bool:
+        """Whether a reply has begun to arrive within ``timeout_s``."""
+        assert self.sock is not None
+        readable, _, _ = select.select([self.sock], [], [], max(timeout_s, 0.0))
+        return bool(readable)
+
+    def receive(self, timeout_s: float | None = None) -> tuple[int, Reply]:
+        """The reply to a request in flight, whole within ``timeout_s`` (default edge.reply_timeout_s)."""
+        frame, received = self._read_reply("reply", timeout_s)
+        try:
+            seq, action, compute_s, mean = protocol.decode_action(frame)
+        except protocol.ProtocolError as exc:
+            raise EdgeDead(f"{self.name} sent a bad action: {exc}") from None
+        sent = self._sent_at.pop(seq, None)
+        if sent is None:
+            in_flight = ", ".join(map(str, sorted(self._sent_at))) or "none"
+            raise EdgeDead(f"{self.name} answered seq {seq}, which is not in flight (in flight: {in_flight})")
+        round_trip = received - sent
+        if not 0.0 <= compute_s <= round_trip:
+            raise EdgeDead(f"{self.name} reported compute time {compute_s:g} s for a {round_trip:g} s round trip")
+        return seq, Reply(action, mean, compute_s, round_trip)
+
+    def request(self, pixels: np.ndarray, nav: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """Lock-step: send, wait for the answer; the episode-runner's policy signature."""
+        _, serialise_s = self.send(pixels, nav)
+        _, reply = self.receive()  # the only request in flight: receive refuses any other seq
+        timings = {
+            "serialise": serialise_s,
+            "round_trip": reply.round_trip_s,
+            "edge_compute": reply.compute_s,
+            "comm": reply.round_trip_s - reply.compute_s,
+            "loop": serialise_s + reply.round_trip_s,
+        }
+        return reply.action, reply.mean if reply.mean is not None else reply.action, timings
