@@ -213,6 +213,8 @@ stages:
       - src/edgedrive/__init__.py
       - src/edgedrive/core
       - src/edgedrive/evaluate/pil.py
+      - src/edgedrive/evaluate/pil_client.py
+      - src/edgedrive/evaluate/edge_node.py
       - src/edgedrive/deploy/bundle.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
@@ -260,6 +262,8 @@ stages:
       - src/edgedrive/core
       - src/edgedrive/evaluate/pil_realtime.py
       - src/edgedrive/evaluate/pil.py
+      - src/edgedrive/evaluate/pil_client.py
+      - src/edgedrive/evaluate/edge_node.py
       - src/edgedrive/deploy/bundle.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
@@ -333,6 +337,7 @@ stages:
       - src/edgedrive/__init__.py
       - src/edgedrive/core
       - src/edgedrive/evaluate/results.py
+      - src/edgedrive/deploy/bundle.py
       - src/edgedrive/pi/pi4_estimate.py
       - ${paths.metrics}/train_vae.json
       - ${paths.metrics}/train_ppo.json

@@ -12,7 +12,8 @@ from tensordict import TensorDict
 from edgedrive.train.agent import state_dim
 from edgedrive.train.ppo import exploration_sigma
 from edgedrive.train.ppo_setup import build_agent, make_advantage
-from edgedrive.train.rl_math import gae_reference, sigma_schedule
+from edgedrive.train.rl_math import sigma_schedule
+from gae_reference import gae_reference
 
 
 @pytest.mark.parametrize(

@@ -16,6 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from edgedrive.deploy import bundle
+
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -28,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     uri_help = "default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml"
     prom = sub.add_parser("promote", help="set alias champion on a model version whose recomputed verdict passes")
     prom.add_argument("version")
-    prom.add_argument("--precision", default="int8", choices=["fp32", "fp16", "int8"])
+    prom.add_argument("--precision", default="int8", choices=bundle.PRECISIONS)
     prom.add_argument("--tracking-uri", default=None, help=uri_help)
     dep = sub.add_parser("deploy", help="write a registered version's bundle for the edge node, after the same check")
     dep.add_argument("--model", default="models:/edgedrive-int8@champion", help="models:/NAME@ALIAS or models:/NAME/VERSION")

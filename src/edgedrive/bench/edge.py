@@ -29,7 +29,7 @@ import numpy as np
 
 from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, load
-from edgedrive.evaluate.pil import EdgeNode, client_for
+from edgedrive.evaluate.edge_node import EdgeNode, client_for
 from edgedrive.train.shards import load_frames
 from edgedrive.core.stats import median_spread
 from edgedrive.core.sampling import evenly_spaced
@@ -90,7 +90,7 @@ def bundle_latencies(cfg: Config, pixels: np.ndarray, nav: np.ndarray, frames: i
     with tempfile.TemporaryDirectory(prefix="bench-edge-") as tmp:
         work = Path(tmp)
         np.savez(work / "in.npz", pixels=pixels[pick], nav=nav[pick], episode=np.zeros(frames, np.int32))
-        for precision in ("fp32", "fp16", "int8"):
+        for precision in bundle.PRECISIONS:
             bundle_dir = Path(cfg.paths.onnx) / precision
             for name, edge in ((label, cfg.edge), ("host", dataclasses.replace(cfg.edge, runtime="host"))):
                 result = run_batch(dataclasses.replace(edge, latency_frames=0), bundle_dir, work, precision, repeats=3)
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load(args.params)
     figures = protocol_overhead(cfg, args.steps)
     if not args.no_bundles:
-        missing = [p for p in ("fp32", "fp16", "int8") if not (Path(cfg.paths.onnx) / p / bundle.MANIFEST_FILE).is_file()]
+        missing = [p for p in bundle.PRECISIONS if not (Path(cfg.paths.onnx) / p / bundle.MANIFEST_FILE).is_file()]
         if missing:
             print(f"error: bundles missing for {missing} in {cfg.paths.onnx}: run `dvc repro quantize` first", file=sys.stderr)
             return 1

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgedrive.deploy import bundle
 from edgedrive.core import atomic, tracking
 from edgedrive.pi import insn_count
 from edgedrive.core.config import Config, EdgeCostConfig
@@ -31,7 +32,7 @@ from edgedrive.core.source import SRC_DIR
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "fp16", "int8")
+PRECISIONS = bundle.PRECISIONS
 REPO_SRC = SRC_DIR
 LABEL = ("guest arm64 instructions per frame under qemu-user (Cortex-A72), 1 onnxruntime thread: exact, "
          "independent of the host's load")

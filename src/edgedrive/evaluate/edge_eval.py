@@ -26,7 +26,7 @@ from edgedrive.pi.runtimes import timing_label
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "fp16", "int8")
+PRECISIONS = bundle.PRECISIONS
 FULL_PASS = ("fp16", "int8")
 """The precisions the edge runs over every dataset frame: Table 5.4's RMSE and the gate's. fp32 on the
 edge is the model the fp32 reference means came from, so its RMSE is only a numerics check (arm64

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import yaml
 
+from edgedrive.deploy import bundle
+
 BEGIN = "<!-- results: rendered by `python -m edgedrive.evaluate.results --write` from metrics/ and reports/; do not edit -->"
 END = "<!-- /results -->"
 SUMMARY_BEGIN = "<!-- summary -->"
@@ -33,7 +35,7 @@ THESIS = {
     "pil": {"distance": "407.4 m (85.1 % of host)", "reward": "1236.97 (82.3 % of host)", "loop": "118.45 ms",
             "comm": "81.6 ms", "speed": "12.92 km/h"},
 }
-PRECISIONS = ("fp32", "fp16", "int8")
+PRECISIONS = bundle.PRECISIONS
 
 
 def _json(root: Path, rel: str) -> dict:
