@@ -374,3 +374,14 @@ def test_stamp_round_trip_and_apt_caches_dropped(tmp_path):
     rootfs.write_stamp(tmp_path, {"recipe_hash": "ab" * 32, "build_s": 1.5})
     assert rootfs.read_stamp(tmp_path, "ab" * 32) == {"recipe_hash": "ab" * 32, "build_s": 1.5}
     assert rootfs.read_stamp(tmp_path, "cd" * 32) is None  # another recipe's
+
+
+def test_the_build_message_quotes_the_last_measured_build(tmp_path) -> None:
+    from edgedrive.pi.rootfs import build_time_hint, write_stamp
+
+    assert build_time_hint(tmp_path) == "expect tens of minutes"
+    for name, seconds, at in (("pi-rootfs-aaaa", 600.0, "2026-01-01T00:00:00+0000"), ("pi-rootfs-bbbb", 3604.5, "2026-02-01T00:00:00+0000")):
+        (tmp_path / name).mkdir()
+        write_stamp(tmp_path / name, {"build_s": seconds, "built_at": at, "recipe_hash": name})
+    (tmp_path / "pi-rootfs-half").mkdir()  # no stamp: a half-built directory says nothing
+    assert build_time_hint(tmp_path) == "the last build in this cache took 60 min"

@@ -145,6 +145,16 @@ def cache_root() -> Path:
     return Path(os.environ.get("EDGEDRIVE_CACHE") or Path.home() / ".cache" / "edgedrive").expanduser()
 
 
+def build_time_hint(cache: Path) -> str:
+    """How long a build takes, from the stamps of the builds in ``cache`` (the last one measured), for
+    the log line that starts a build."""
+    stamps = [s for d in sorted(Path(cache).glob("pi-rootfs-*")) if (s := read_stamp(d)) and "build_s" in s]
+    if not stamps:
+        return "expect tens of minutes"
+    last = max(stamps, key=lambda s: s.get("built_at", ""))
+    return f"the last build in this cache took {last['build_s'] / 60:.0f} min"
+
+
 def read_stamp(rootfs: Path, recipe: str | None = None) -> dict[str, Any] | None:
     """The ``.complete`` stamp of a finished build, or None: missing, half-built, or (given
     ``recipe``) built from another recipe."""
@@ -452,8 +462,8 @@ def build_rootfs(cfg: EdgeConfig, rootfs: Path, requirements: Path = EDGE_REQUIR
     digest = recipe_hash(cfg, requirements)
     pins = _pins(requirements)
     t_start = time.monotonic()
-    log.info("building the emulated Pi (%s %s, %s) into %s; this takes about 5 minutes",
-             cfg.debian_suite, ARCH, runtime, rootfs)
+    log.info("building the emulated Pi (%s %s, %s) into %s; debootstrap's second stage and pip run under "
+             "qemu: %s", cfg.debian_suite, ARCH, runtime, rootfs, build_time_hint(Path(rootfs).parent))
     with atomic.directory(rootfs) as tmp:
         first = [debootstrap, f"--arch={ARCH}", "--foreign", f"--variant={VARIANT}",
                  f"--include={','.join(PACKAGES)}"]
