@@ -194,7 +194,5 @@ paths:
   reports: reports
   onnx: models/onnx
   dataset: data/eval
-  edge_eval: reports/edge_eval
-  pil: reports/pil
   seeds: seeds/runs
 experiment_name: default

@@ -385,3 +385,10 @@ def test_the_build_message_quotes_the_last_measured_build(tmp_path) -> None:
         write_stamp(tmp_path / name, {"build_s": seconds, "built_at": at, "recipe_hash": name})
     (tmp_path / "pi-rootfs-half").mkdir()  # no stamp: a half-built directory says nothing
     assert build_time_hint(tmp_path) == "the last build in this cache took 60 min"
+
+
+def test_every_runtime_the_config_accepts_has_its_class_or_is_the_real_pi() -> None:
+    from edgedrive.core.config import EDGE_RUNTIMES
+    from edgedrive.pi.runtimes import REMOTE, RUNTIMES
+
+    assert sorted((*RUNTIMES, REMOTE)) == sorted(EDGE_RUNTIMES)

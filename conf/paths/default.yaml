@@ -7,6 +7,4 @@ plots: plots
 reports: reports
 onnx: models/onnx
 dataset: data/eval
-edge_eval: reports/edge_eval
-pil: reports/pil
 seeds: seeds/runs

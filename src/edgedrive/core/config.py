@@ -17,6 +17,12 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 
+PRECISIONS = ("fp32", "fp16", "int8")
+"""The precisions a bundle is exported or quantized to, in this order everywhere."""
+EDGE_RUNTIMES = ("rootfs", "proot", "container", "host", "remote")
+"""Where the edge node runs (``edge.runtime``): see :mod:`edgedrive.pi.runtimes`."""
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of range."""
 
@@ -477,7 +483,7 @@ class EdgeConfig:
         _require_positive(self)
         if self.latency_frames < 0:
             raise ConfigError(f"edge.latency_frames must be >= 0, got {self.latency_frames}")
-        _require_choice("edge.runtime", self.runtime, ("rootfs", "proot", "container", "host", "remote"))
+        _require_choice("edge.runtime", self.runtime, EDGE_RUNTIMES)
         _require_choice("edge.container_engine", self.container_engine, ("podman", "docker"))
         if not 0 <= self.port < 65536:
             raise ConfigError(f"edge.port must lie in [0, 65535], got {self.port}")
@@ -526,7 +532,7 @@ class PilConfig:
         """ConfigError naming the key of a value out of range: a count, std or rate that is not > 0, an
         unknown precision or mode, the fail-safe and stall-trial timings and the pil_realtime rates."""
         _require_positive(self)
-        _require_choice("pil.precision", self.precision, ("fp32", "fp16", "int8"))
+        _require_choice("pil.precision", self.precision, PRECISIONS)
         _require_choice("pil.mode", self.mode, ("lockstep", "realtime"))
         if not (math.isfinite(self.safe_after_ms) and self.safe_after_ms > 0):
             raise ConfigError(f"pil.safe_after_ms must be a finite number > 0, got {self.safe_after_ms!r}")
@@ -591,7 +597,7 @@ class EdgeCostConfig:
         """ConfigError naming the key of a value that is not > 0, a CPI band whose optimistic end lies
         above its pessimistic one or fewer than 3 counted processes."""
         _require_positive(self)
-        for p in ("fp32", "fp16", "int8"):
+        for p in PRECISIONS:
             band = getattr(self.cpi, p)
             if band.optimistic > band.pessimistic:
                 raise ConfigError(f"edge_cost.cpi.{p}: optimistic ({band.optimistic}) must be <= pessimistic ({band.pessimistic})")
@@ -678,8 +684,6 @@ class PathsConfig:
     reports: str
     onnx: str
     dataset: str
-    edge_eval: str
-    pil: str
     seeds: str
     """The seed study's runs: per seed, <seeds>/<seed>/{model,checkpoints,metrics,plots,reports} (seeds/dvc.yaml is its pipeline)."""
 

@@ -17,10 +17,10 @@ from typing import Any
 
 from edgedrive.core import atomic
 from edgedrive.core.hashing import sha256_file
+from edgedrive.core.config import PRECISIONS
 from edgedrive.core.stage import StageError
 
 FORMAT = "edgedrive.bundle/1"
-PRECISIONS = ("fp32", "fp16", "int8")
 ENCODER_FILE = "encoder.onnx"
 ACTOR_FILE = "actor.onnx"
 MANIFEST_FILE = "manifest.json"
