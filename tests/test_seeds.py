@@ -60,6 +60,17 @@ def test_seed_config_moves_every_written_path_under_the_seed() -> None:
         seed_config(cfg, 7)
 
 
+def test_each_seed_stage_names_its_main_stage_function() -> None:
+    from edgedrive.deploy.quantize import quantize_stage
+    from edgedrive.studies.seeds import SEED_STAGES, seed_stage_function
+
+    assert list(SEED_STAGES) == ["generate_dataset", "quantize", "edge_eval", "pil", "gate"]
+    assert seed_stage_function("quantize") is quantize_stage
+    assert all(callable(seed_stage_function(name)) for name in SEED_STAGES)
+    with pytest.raises(ConfigError, match="no seed stage 'train'"):
+        seed_stage_function("train")
+
+
 @pytest.mark.parametrize("extra", [[], [0, 1], [1, 1], [-1]])
 def test_seeds_extra_is_validated(extra) -> None:
     with pytest.raises(ConfigError, match="seeds.extra"):

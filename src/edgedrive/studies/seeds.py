@@ -176,7 +176,7 @@ def read_rows(cfg: Config) -> dict[int, dict[str, float]]:
     dirs.update({s: (seed_dir(cfg, s) / "metrics", f"_seed@{s}") for s in cfg.seeds.extra})
     rows = {}
     for seed, (metrics, suffix) in dirs.items():
-        read = {name: _metrics(metrics / f"{name}.json", seed, name + suffix) for name in ("generate_dataset", *SEED_STAGES[1:])}
+        read = {name: _metrics(metrics / f"{name}.json", seed, name + suffix) for name in SEED_STAGES}
         try:
             rows[seed] = seed_row(read["generate_dataset"]["episodes"]) | verdict_row(
                 read["edge_eval"], read["quantize"], read["pil"], read["gate"])
