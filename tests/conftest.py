@@ -64,6 +64,15 @@ def smoke_repo(tmp_path_factory) -> Path:
     return repo
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (scripts/dev test runs two processes, --dist loadgroup), every test that uses the
+    reproduced smoke pipeline runs in the same process: the pipeline is reproduced once, and no two
+    tests run DVC in that one repository at the same time."""
+    for item in items:
+        if "smoke_repo" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("smoke_pipeline"))
+
+
 def pytest_configure(config):
     """Print the 40 slowest tests on every run, CI's included (unless asked otherwise with --durations), so
     the test budget is watched where it is spent. Here, not in pyproject.toml: that file is part of the
