@@ -30,8 +30,16 @@
 #     python -m edgedrive deploy --key-file /root/.cache/edgedrive/keys/pil.key   # -> models/deployed/int8
 #   EDGE_BUNDLE=../models/deployed/int8 docker compose -f docker/compose.yaml --profile pil up -d edge
 #
+# The DVC remote (remote "team" in .dvc/config): MinIO, bucket edgedrive, on the host's loopback :9000.
+# The trained outputs are pushed once and pulled by every clone, CI's gate job included (README):
+#   docker compose -f docker/compose.yaml up -d minio minio-bucket
+#   export AWS_ENDPOINT_URL_S3=http://127.0.0.1:9000 AWS_ACCESS_KEY_ID=edgedrive AWS_SECRET_ACCESS_KEY=...
+#   dvc push            # after dvc repro;   dvc pull   in a fresh clone
+# The pipeline container reaches it as minio:9000 with the same credentials (its environment below).
+#
 # One person needs none of this: `bash scripts/dev repro` uses a local SQLite store (README).
-# Set POSTGRES_PASSWORD in the environment (or an .env file beside this one) for anything shared.
+# Set POSTGRES_PASSWORD and MINIO_ROOT_PASSWORD in the environment (or an .env file beside this one) for
+# anything shared.
 name: edgedrive
 
 x-pipeline-image: &pipeline-image
@@ -55,6 +63,42 @@ services:
       timeout: 5s
       retries: 20
     restart: unless-stopped
+
+  minio:
+    # a community release on Docker Hub (MinIO publishes source only since October 2025). Never started
+    # here (no Docker engine): tests/test_dvc_remote.py runs a WebDAV server as the remote instead
+    image: minio/minio:RELEASE.2025-06-13T11-33-47Z
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-edgedrive}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-edgedrive-minio}
+    volumes:
+      - miniodata:/data
+    # the API for dvc push/pull on the host, the console for people; loopback only
+    ports:
+      - "127.0.0.1:9000:9000"
+      - "127.0.0.1:9001:9001"
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  minio-bucket:
+    # once: the bucket DVC's remote lives in (mc ships in MinIO's image)
+    image: minio/minio:RELEASE.2025-06-13T11-33-47Z
+    entrypoint:
+      - sh
+      - -c
+      - mc alias set stack http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" && mc mb --ignore-existing stack/edgedrive
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-edgedrive}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-edgedrive-minio}
+    depends_on:
+      minio:
+        condition: service_healthy
+    restart: "no"
 
   mlflow:
     <<: *pipeline-image
@@ -94,6 +138,10 @@ services:
     <<: *pipeline-image
     environment:
       MLFLOW_TRACKING_URI: http://mlflow:5000
+      # DVC's remote "team" (dvc push / dvc pull in this container)
+      AWS_ENDPOINT_URL_S3: http://minio:9000
+      AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-edgedrive}
+      AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:-edgedrive-minio}
     # The repository, so DVC's cache and every output stay on the host; the emulated Pi's root
     # filesystem is cached in a volume. Root and privileged: edge_eval and pil start the emulated Pi
     # (a chroot with bind mounts, through the host's binfmt_misc).
@@ -150,5 +198,6 @@ services:
 
 volumes:
   pgdata:
+  miniodata:
   mlartifacts:
   edgedrive-cache:

@@ -121,7 +121,7 @@ def test_content_hash_follows_the_bytes(tmp_path):
 def test_compose_stack_wiring():
     stack = yaml.safe_load((ROOT / "docker/compose.yaml").read_text())
     services = stack["services"]
-    assert set(services) == {"postgres", "mlflow", "pipeline", "edge"}
+    assert set(services) == {"postgres", "minio", "minio-bucket", "mlflow", "pipeline", "edge"}
     server = " ".join(services["mlflow"]["command"])
     assert "--backend-store-uri postgresql+psycopg2://mlflow:" in server and "@postgres:5432/mlflow" in server
     assert "--serve-artifacts --artifacts-destination /mlartifacts" in server  # proxied artifact storage
@@ -129,6 +129,11 @@ def test_compose_stack_wiring():
     assert services["mlflow"]["depends_on"]["postgres"]["condition"] == "service_healthy"
     assert services["pipeline"]["environment"]["MLFLOW_TRACKING_URI"] == "http://mlflow:5000"
     assert "..:/work" in services["pipeline"]["volumes"]  # DVC's cache and the outputs stay on the host
+    # DVC's remote "team": MinIO, its API on the host's loopback, reached by the pipeline as minio:9000
+    assert "127.0.0.1:9000:9000" in services["minio"]["ports"]
+    assert services["pipeline"]["environment"]["AWS_ENDPOINT_URL_S3"] == "http://minio:9000"
+    assert "stack/edgedrive" in services["minio-bucket"]["entrypoint"][-1]
+    assert services["minio-bucket"]["image"] == services["minio"]["image"]
     edge = services["edge"]
     assert edge["platform"] == "linux/arm64" and edge["environment"]["QEMU_CPU"] == "cortex-a72"
     assert all(v.endswith(":ro") for v in edge["volumes"])

@@ -23,7 +23,7 @@ lockstep loop (not pil_realtime's rates and stall trial, not edge_eval's latency
 batches on the edge (not the PIL link's port, timeouts and key). Older partial lists (quantize's
 dataset.sigma, edge_count's edge.qemu_cpu) were narrowed by reading the code: their other keys have
 names (seed, runtime) that every module uses, which a check by name cannot tell apart."""
-PARTS = ("core", "sim", "edge", "train", "deploy", "pi", "evaluate", "bench", "studies")
+PARTS = ("core", "sim", "edge", "train", "deploy", "pi", "evaluate", "bench", "studies", "team")
 
 
 def _module_name(path: Path) -> str:
@@ -109,6 +109,14 @@ def test_the_parts_depend_downwards_only() -> None:
     assert folded["sim"] <= {"core"}
     assert folded["train"] <= {"core", "sim"}
     assert "evaluate" not in folded["deploy"] and "bench" not in folded["evaluate"]
+    assert all("team" not in deps for deps in folded.values())  # the team's tooling sits on top
+
+
+def test_no_stage_lists_or_reaches_the_team_tooling() -> None:
+    """edgedrive.team (the CI job, the WebDAV remote) is no stage's dependency: changing it re-runs
+    nothing, so the gate job's own code never invalidates the outputs it pulls."""
+    for stage in stage_deps.stages(ROOT):
+        assert not [d for d in stage.deps if d.startswith("src/edgedrive/team") or d == "src/edgedrive"], stage.name
 
 
 def test_the_package_root_holds_only_the_package_and_its_cli() -> None:

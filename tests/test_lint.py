@@ -39,7 +39,26 @@ def _actionlint() -> str:
 
 
 def test_there_are_workflows() -> None:
-    assert [p.name for p in WORKFLOWS] == ["ci.yml"]
+    assert [p.name for p in WORKFLOWS] == ["ci.yml", "gate.yml", "promote.yml"]
+
+
+def test_the_gate_job_is_the_project_script_and_promote_is_by_hand() -> None:
+    """The gate workflow's steps are scripts/dev ci-gate (what tests/test_dvc_remote.py runs), on pull
+    requests and on main (which pushes); promote runs python -m edgedrive promote on a version it is given."""
+    import yaml
+
+    gate = yaml.safe_load((ROOT / ".github/workflows/gate.yml").read_text())
+    assert set(gate[True]) == {"pull_request", "push"}  # YAML 1.1 reads the key "on" as True
+    run = " ".join(step.get("run", "") for step in gate["jobs"]["gate"]["steps"])
+    assert "bash scripts/dev ci-gate --out gate-artifacts" in run and '--summary "$GITHUB_STEP_SUMMARY"' in run
+    assert "--push" in run and '"$GITHUB_EVENT_NAME" = push' in run
+    assert any(step.get("uses", "").startswith("actions/upload-artifact") and step["with"]["path"] == "gate-artifacts/"
+               for step in gate["jobs"]["gate"]["steps"])
+    promote = yaml.safe_load((ROOT / ".github/workflows/promote.yml").read_text())
+    assert promote[True]["workflow_dispatch"]["inputs"]["version"]["required"] is True
+    job = promote["jobs"]["promote"]
+    assert job["env"]["VERSION"] == "${{ inputs.version }}"
+    assert 'python -m edgedrive promote "$VERSION" --precision "$PRECISION"' in job["steps"][-1]["run"]
 
 
 def test_actionlint_finds_nothing() -> None:

@@ -1,0 +1,247 @@
+"""The CI job that gates the real candidate (``scripts/dev ci-gate``; the ``gate`` workflow runs it).
+
+1. the trained outputs are pulled from the DVC remote (``dvc pull``), so nothing retrains that the
+   change did not touch;
+2. ``dvc repro`` re-runs what the change touched: a quantization change re-runs quantize -> gate, not
+   training; an unchanged checkout re-runs nothing and its committed verdict stands;
+3. the gate table (``reports/gate.md``) goes into the job summary and, with the job's own record
+   (``ci_gate.json``: stages re-run, wall times) and the DVC log, into the artifact folder;
+4. with ``--push`` (the job on main), the outputs it produced are pushed back to the remote.
+
+Exit status: 0 the candidate passes every gate; 1 a gate fails; 2 the job could not reach a verdict
+(the remote, a stage before the gate, a missing file): its summary says which.
+
+The remote is the repository's DVC remote (``--remote``, else DVC's default). A CI runner gives it from
+its secrets through the environment: EDGEDRIVE_DVC_REMOTE_URL (replaces the remote's URL),
+EDGEDRIVE_DVC_REMOTE_USER and EDGEDRIVE_DVC_REMOTE_PASSWORD (a WebDAV remote's credentials; an S3
+remote reads AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY itself). They are written to the checkout's
+``.dvc/config.local`` (which git ignores) through DVC's own config API, never on a command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+
+URL_ENV = "EDGEDRIVE_DVC_REMOTE_URL"
+USER_ENV = "EDGEDRIVE_DVC_REMOTE_USER"
+PASSWORD_ENV = "EDGEDRIVE_DVC_REMOTE_PASSWORD"
+PASS, GATE_FAILED, NO_VERDICT = 0, 1, 2
+
+
+@dataclass
+class JobRecord:
+    """What one run of the job did: written as ``ci_gate.json`` beside the gate table."""
+
+    remote: str
+    stages_run: list[str] = field(default_factory=list)
+    failed_stage: str | None = None
+    passed: bool | None = None  # None: no verdict was reached
+    seconds: dict[str, float] = field(default_factory=dict)  # pull, repro, push: wall time, this runner
+    error: str | None = None
+
+    @property
+    def exit_code(self) -> int:
+        if self.passed is None:
+            return NO_VERDICT
+        return PASS if self.passed else GATE_FAILED
+
+
+# --- pure: reading DVC's output and the gate's ---------------------------------------------------------
+
+_RUNNING = re.compile(r"^Running stage '([^']+)'", re.MULTILINE)
+_FAILED = re.compile(r"failed to reproduce '([^']+)'")
+
+
+def stages_run(dvc_output: str) -> list[str]:
+    """The stages ``dvc repro`` ran, in order, from its output (``Running stage 'X':``)."""
+    return _RUNNING.findall(dvc_output)
+
+
+def failed_stage(dvc_output: str) -> str | None:
+    """The stage ``dvc repro`` stopped at (``ERROR: failed to reproduce 'X'``), if any."""
+    found = _FAILED.findall(dvc_output)
+    return found[-1] if found else None
+
+
+def verdict(repro_ok: bool, failed: str | None, gate_record: dict | None) -> bool | None:
+    """The candidate's verdict: the gate's own (``passed`` in its metrics) when the gate decided, None
+    when the job never got a verdict (a stage before the gate failed, or the gate crashed)."""
+    if gate_record is None or not isinstance(gate_record.get("passed"), bool):
+        return None
+    if repro_ok:
+        return gate_record["passed"]
+    if failed == "gate" and gate_record["passed"] is False:
+        return False
+    return None
+
+
+def summary_markdown(record: JobRecord, gate_table: str | None) -> str:
+    """The job summary: the verdict, the gate table, what was re-run and how long each step took."""
+    head = {PASS: "PASS", GATE_FAILED: "FAIL: a gate fails", NO_VERDICT: "no verdict"}[record.exit_code]
+    lines = [f"## edgedrive gate: {head}", ""]
+    if record.error:
+        lines += [f"**The job could not gate:** {record.error}", ""]
+    if gate_table and record.passed is not None:
+        lines += [gate_table.strip(), ""]
+    ran = ", ".join(f"`{s}`" for s in record.stages_run) or "none (every output came from the remote)"
+    lines.append(f"Stages re-run by `dvc repro`: {ran}.")
+    if record.failed_stage:
+        lines.append(f"`dvc repro` stopped at `{record.failed_stage}`.")
+    times = ", ".join(f"{step} {seconds:.1f} s" for step, seconds in record.seconds.items())
+    lines += [f"Wall time on this runner: {times}. DVC remote: `{record.remote}`.", ""]
+    return "\n".join(lines)
+
+
+# --- side effects: DVC, files --------------------------------------------------------------------------
+
+
+def _dvc(args: list[str], repo: Path, log) -> subprocess.CompletedProcess:
+    """DVC in ``repo``, its output (stdout and stderr interleaved) echoed and kept."""
+    proc = subprocess.Popen([sys.executable, "-m", "dvc", *args], cwd=repo, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        log.write(line)
+        log.flush()
+        sys.stdout.write(line)
+    proc.wait()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "".join(lines), "")
+
+
+def configure_remote(repo: Path, name: str | None, environ: dict[str, str]) -> str:
+    """The remote the job uses (``name``, else DVC's default), with URL and credentials from the
+    environment written to ``.dvc/config.local``. Returns its name; a missing remote is an error."""
+    from dvc.config import Config
+
+    config = Config(dvc_dir=str(repo / ".dvc"))
+    name = name or config["core"].get("remote")
+    url, user, password = (environ.get(k) for k in (URL_ENV, USER_ENV, PASSWORD_ENV))
+    if not name:
+        raise JobError("no DVC remote: pass --remote NAME, or set a default one (dvc remote default NAME)")
+    if name not in config["remote"] and not url:
+        raise JobError(f"no DVC remote named {name!r} (dvc remote list), and {URL_ENV} is not set")
+    if url or user or password:
+        with config.edit("local") as local:
+            section = local["remote"].setdefault(name, {})
+            if url:
+                section["url"] = url
+            if user:
+                section["user"] = user
+            if password:
+                section["password"] = password
+    return name
+
+
+def remote_url(repo: Path, name: str) -> str:
+    """The remote's URL as DVC resolves it (credentials are never part of it)."""
+    from dvc.config import Config
+
+    return Config(dvc_dir=str(repo / ".dvc"))["remote"][name]["url"]
+
+
+class JobError(Exception):
+    """The job cannot reach a verdict; the message says why."""
+
+
+def gate_paths(repo: Path) -> tuple[Path, Path]:
+    """The gate's metrics and table, where params.yaml's ``paths`` put them."""
+    try:
+        params = yaml.safe_load((repo / "params.yaml").read_text()) or {}
+    except OSError as exc:
+        raise JobError(f"no params.yaml in {repo}: run the job in the repository's root ({exc.strerror})") from None
+    paths = params.get("paths", {})
+    return repo / paths.get("metrics", "metrics") / "gate.json", repo / paths.get("reports", "reports") / "gate.md"
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow_missing: bool = False,
+            repro_args: tuple[str, ...] = (), environ: dict[str, str] | None = None) -> JobRecord:
+    """Pull, reproduce, record (and with ``push``, push); the record says what happened."""
+    environ = dict(os.environ if environ is None else environ)
+    out.mkdir(parents=True, exist_ok=True)
+    record = JobRecord(remote=remote or "")
+    gate_json = gate_md = None
+    with open(out / "dvc.log", "w") as log:
+        try:
+            name = configure_remote(repo, remote, environ)
+            gate_json, gate_md = gate_paths(repo)
+            record.remote = f"{name} ({remote_url(repo, name)})"
+            pull = _timed(record, "pull", ["pull", "-r", name, *(["--allow-missing"] if allow_missing else [])], repo, log)
+            if pull.returncode != 0:
+                raise JobError(f"dvc pull from {name} failed (exit {pull.returncode}): the remote lacks the "
+                               "trained outputs, or cannot be reached (see dvc.log)")
+            repro = _timed(record, "repro", ["repro", *repro_args], repo, log)
+            record.stages_run = stages_run(repro.stdout)
+            record.failed_stage = failed_stage(repro.stdout) if repro.returncode else None
+            # the verdict of this checkout: written by this repro's gate, or, when nothing re-ran, the
+            # committed one of the very outputs that were pulled
+            decided = "gate" in record.stages_run or (repro.returncode == 0 and gate_json.exists())
+            record.passed = verdict(repro.returncode == 0, record.failed_stage, _read_json(gate_json) if decided else None)
+            if record.passed is None:
+                raise JobError(f"dvc repro stopped at {record.failed_stage or 'an unknown stage'} "
+                               f"(exit {repro.returncode}) before the gate decided (see dvc.log)")
+            if push and repro.returncode == 0:
+                pushed = _timed(record, "push", ["push", "-r", name], repo, log)
+                if pushed.returncode != 0:
+                    record.passed = None  # the main branch's job has not done its job
+                    raise JobError(f"dvc push to {name} failed (exit {pushed.returncode}; see dvc.log)")
+        except JobError as exc:
+            record.error = str(exc)
+    for path in (gate_json, gate_md) if record.passed is not None else ():
+        if path.exists():
+            shutil.copy(path, out / path.name)
+    (out / "ci_gate.json").write_text(json.dumps(asdict(record), indent=2) + "\n")
+    return record
+
+
+def _timed(record: JobRecord, step: str, args: list[str], repo: Path, log) -> subprocess.CompletedProcess:
+    start = time.monotonic()
+    proc = _dvc(args, repo, log)
+    record.seconds[step] = round(time.monotonic() - start, 1)
+    return proc
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m edgedrive ci-gate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--remote", default=None, help="the DVC remote to pull from (default: DVC's default remote)")
+    parser.add_argument("--out", type=Path, default=Path("gate-artifacts"),
+                        help="the artifact folder: gate.md, gate.json, ci_gate.json, dvc.log")
+    parser.add_argument("--summary", type=Path, default=None,
+                        help="a Markdown file the summary is appended to (GitHub's $GITHUB_STEP_SUMMARY)")
+    parser.add_argument("--push", action="store_true", help="push the outputs to the remote after a passing repro")
+    parser.add_argument("--allow-missing", action="store_true",
+                        help="pull what the remote has and reproduce the rest (by default a missing output fails the job)")
+    args, repro_args = parser.parse_known_args(argv)
+    repo = Path.cwd()
+    record = run_job(repo, args.remote, args.out, push=args.push, allow_missing=args.allow_missing,
+                     repro_args=tuple(repro_args))
+    table = (args.out / "gate.md").read_text() if (args.out / "gate.md").exists() else None
+    summary = summary_markdown(record, table)
+    (args.out / "summary.md").write_text(summary)
+    if args.summary is not None:
+        with open(args.summary, "a") as fh:
+            fh.write(summary)
+    print(summary, file=sys.stderr)
+    return record.exit_code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
