@@ -59,7 +59,11 @@ def make_smoke_repo(repo: Path) -> Path:
 def smoke_repo(tmp_path_factory) -> Path:
     """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
     repo = make_smoke_repo(tmp_path_factory.mktemp("smoke-repo"))
-    proc = _dvc("repro", cwd=repo)
+    # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem (packages
+    # installed under qemu), beside the edge image's build in the other test process; 15 min was
+    # exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
+    proc = _run([sys.executable, "-m", "dvc", "repro"], cwd=repo, timeout=2400,
+                env={k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return repo
 
