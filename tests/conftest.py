@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import shutil
 import subprocess
@@ -55,23 +57,82 @@ def make_smoke_repo(repo: Path) -> Path:
     return repo
 
 
+def _shared_root(tmp_path_factory) -> Path:
+    """The folder all test processes of this session share: under pytest-xdist each worker's basetemp
+    is popen-gwN inside it; without xdist, the basetemp itself."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _flock(path: Path, mode: int):
+    with open(path, "a+") as fh:
+        fcntl.flock(fh, mode)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
-def smoke_repo(tmp_path_factory) -> Path:
-    """A copy of the project's pipeline files with params.yaml composed for experiment=smoke, reproduced."""
-    repo = make_smoke_repo(tmp_path_factory.mktemp("smoke-repo"))
-    # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem (packages
-    # installed under qemu), beside the edge image's build in the other test process; 15 min was
-    # exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
-    proc = _run([sys.executable, "-m", "dvc", "repro"], cwd=repo, timeout=2400,
-                env={k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"})
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+def smoke_built(tmp_path_factory) -> Path:
+    """The smoke pipeline, reproduced once per test session for every test process: the first process
+    to ask builds it under a file lock, the other waits and shares it (a failed build is recorded, so the
+    other fails at once with the same message instead of building again).
+
+    Tests that only read files no test rewrites (bundles, datasets, the main stages' metrics), or copy the
+    repository with :func:`copy_smoke_repo`, take this fixture and run in either process. Tests that
+    run DVC or a stage inside the repository take ``smoke_repo``."""
+    root = _shared_root(tmp_path_factory)
+    repo, done, failed = root / "smoke-repo", root / "smoke-repo.done", root / "smoke-repo.failed"
+    with _flock(root / "smoke-repo.build.lock", fcntl.LOCK_EX):
+        if failed.exists():
+            raise AssertionError(failed.read_text())
+        if not done.exists():
+            shutil.rmtree(repo, ignore_errors=True)
+            make_smoke_repo(repo)
+            # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem
+            # (packages installed under qemu), beside the edge image's build in the other test process;
+            # 15 min was exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
+            proc = _run([sys.executable, "-m", "dvc", "repro"], cwd=repo, timeout=2400,
+                        env={k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"})
+            if proc.returncode != 0:
+                failed.write_text("the smoke pipeline failed:\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
+                raise AssertionError(failed.read_text())
+            done.touch()
     return repo
 
 
+@pytest.fixture(scope="session")
+def smoke_repo(smoke_built) -> Path:
+    """The reproduced smoke pipeline, for tests that run DVC or a stage inside it. They run in one
+    process, one after another (pytest_collection_modifyitems), and each holds the repository's
+    exclusive lock while it runs, so no :func:`copy_smoke_repo` copies it half-written."""
+    return smoke_built
+
+
+@pytest.fixture(autouse=True)
+def _smoke_repo_exclusive(request):
+    if "smoke_repo" not in request.fixturenames:
+        yield
+        return
+    root = _shared_root(request.getfixturevalue("tmp_path_factory"))
+    with _flock(root / "smoke-repo.rw.lock", fcntl.LOCK_EX):
+        yield
+
+
+def copy_smoke_repo(built: Path, dest: Path, **copytree_args) -> Path:
+    """A private copy of the reproduced smoke pipeline (``smoke_built``), taken while no test runs inside
+    it (the shared lock against ``smoke_repo``'s exclusive one)."""
+    with _flock(built.parent / "smoke-repo.rw.lock", fcntl.LOCK_SH):
+        shutil.copytree(built, dest, **copytree_args)
+    return dest
+
+
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (scripts/dev test runs two processes, --dist loadgroup), every test that uses the
-    reproduced smoke pipeline runs in the same process: the pipeline is reproduced once, and no two
-    tests run DVC in that one repository at the same time."""
+    """Under pytest-xdist (scripts/dev test runs two processes, --dist loadgroup), every test that runs DVC
+    or a stage inside the reproduced smoke pipeline (``smoke_repo``) runs in the same process, one after
+    another; the tests that read it or copy it (``smoke_built``) go to either process."""
     for item in items:
         if "smoke_repo" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("smoke_pipeline"))

@@ -13,8 +13,8 @@ from edgedrive.bench.edge import main
 pytestmark = pytest.mark.slow
 
 
-def test_bench_edge_prints_and_logs_every_figure(smoke_repo, monkeypatch, capsys, tmp_path):
-    monkeypatch.chdir(smoke_repo)
+def test_bench_edge_prints_and_logs_every_figure(smoke_built, monkeypatch, capsys, tmp_path):
+    monkeypatch.chdir(smoke_built)
     uri = f"sqlite:///{tmp_path / 'bench.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     assert main(["--steps", "30", "--frames", "2", "--count-processes", "2"]) == 0

@@ -21,6 +21,7 @@ from edgedrive.pi import containers
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
 from edgedrive.pi.rootfs import GUEST_EDGE, PI4_CPUINFO, Bind
+from conftest import copy_smoke_repo
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -329,15 +330,15 @@ def test_edge_image_serves_a_signed_bundle_with_the_key_and_refuses_another_keys
 
 
 @pytest.mark.slow
-def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_repo, edge_image, tmp_path):
+def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_built, edge_image, tmp_path):
     """One requirements list, so the image and the emulated Pi cannot drift: bit-identical means."""
     from edgedrive.deploy.dataset import load_dataset
     from edgedrive.evaluate.edge_eval import run_batch
 
-    cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
-    _, episodes = load_dataset(smoke_repo / cfg.paths.dataset)
+    cfg = from_dict(yaml.safe_load((smoke_built / "params.yaml").read_text()))
+    _, episodes = load_dataset(smoke_built / cfg.paths.dataset)
     pixels, nav = episodes[0]["pixels"][:8], episodes[0]["nav"][:8]
-    bundle = smoke_repo / cfg.paths.onnx / "int8"
+    bundle = smoke_built / cfg.paths.onnx / "int8"
     with tempfile.TemporaryDirectory(prefix="edge-batch-") as tmp:
         work = Path(tmp)
         np.savez(work / "in.npz", pixels=pixels, nav=nav, episode=np.zeros(len(nav), np.int32))
@@ -349,11 +350,11 @@ def test_container_and_rootfs_edge_nodes_compute_the_same_actions(smoke_repo, ed
 
 
 @pytest.mark.slow
-def test_smoke_pil_episode_with_the_arm64_container_as_edge_node(smoke_repo, edge_image):
+def test_smoke_pil_episode_with_the_arm64_container_as_edge_node(smoke_built, edge_image):
     from edgedrive.evaluate.pil import run_pil
 
-    cfg = from_dict(yaml.safe_load((smoke_repo / "params.yaml").read_text()))
-    paths = {f.name: str(smoke_repo / getattr(cfg.paths, f.name)) for f in dataclasses.fields(cfg.paths)}
+    cfg = from_dict(yaml.safe_load((smoke_built / "params.yaml").read_text()))
+    paths = {f.name: str(smoke_built / getattr(cfg.paths, f.name)) for f in dataclasses.fields(cfg.paths)}
     cfg = dataclasses.replace(
         cfg,
         paths=dataclasses.replace(cfg.paths, **paths),
@@ -363,25 +364,25 @@ def test_smoke_pil_episode_with_the_arm64_container_as_edge_node(smoke_repo, edg
     report = run_pil(cfg)
     assert report["runtime"] == "container" and report["emulated"]
     (episode,) = report["episodes"]
-    host = json.loads((smoke_repo / "metrics/generate_dataset.json").read_text())["episodes"][0]
+    host = json.loads((smoke_built / "metrics/generate_dataset.json").read_text())["episodes"][0]
     # the same seed and the same sampling noise as the host's episode 0: the container drives like it
     assert episode["distance_m"] == pytest.approx(host["distance_m"], rel=0.05)
     lat = report["latency"]
     assert lat["loop_ms_median"] >= lat["edge_compute_ms_median"] > 0 and lat["comm_ms_median"] >= 0
-    rootfs = json.loads((smoke_repo / "metrics/pil.json").read_text())["latency"]
+    rootfs = json.loads((smoke_built / "metrics/pil.json").read_text())["latency"]
     print(f"\nPIL loop latency (emulated, smoke models): container {lat['loop_ms_median']:.1f} ms "
           f"(comm {lat['comm_ms_median']:.2f}), rootfs {rootfs['loop_ms_median']:.1f} ms "
           f"(comm {rootfs['comm_ms_median']:.2f})")
 
 
 @pytest.mark.slow
-def test_pipeline_image_runs_a_stage_on_the_mounted_repository(smoke_repo, pipeline_image, tmp_path):
+def test_pipeline_image_runs_a_stage_on_the_mounted_repository(smoke_built, pipeline_image, tmp_path):
     proc = _podman("image", "inspect", pipeline_image["tag"])
     (meta,) = json.loads(proc.stdout)
     assert meta["Architecture"] == "amd64" and meta["Config"]["User"] == "1000"
     assert meta["Config"]["Cmd"] == ["dvc", "repro"] and meta["Config"]["WorkingDir"] == "/work"
     repo = tmp_path / "repo"
-    shutil.copytree(smoke_repo, repo, symlinks=True)
+    copy_smoke_repo(smoke_built, repo, symlinks=True)
     for out in ("data/frames", "metrics/collect.json"):
         path = repo / out
         shutil.rmtree(path) if path.is_dir() else path.unlink()

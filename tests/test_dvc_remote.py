@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import copy_smoke_repo
 from edgedrive.team import ci_gate, webdav_remote
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -226,6 +227,13 @@ def test_the_team_remote_sends_its_requests_to_the_endpoint_the_environment_give
 # --- the smoke pipeline through the remote and the CI job ------------------------------------------------
 
 
+def _team_ignore(folder: str, names: list[str]) -> list[str]:
+    """copytree's ignore: no local MLflow store, no checkpoints or bytecode, and at the top no seed study."""
+    skip = [n for n in names if n in ("mlflow.db", "mlruns", "mlartifacts", "checkpoints", "__pycache__")]
+    at_top = (Path(folder) / ".dvc").is_dir()
+    return skip + ([n for n in names if n == "seeds"] if at_top else [])
+
+
 def _git(args, cwd):
     proc = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
@@ -234,12 +242,14 @@ def _git(args, cwd):
 
 @pytest.mark.slow
 def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_ci_job_gates_it(
-        smoke_repo, remote_server, tmp_path):
+        smoke_built, remote_server, tmp_path):
     url, root = remote_server
     (root / "smoke").mkdir()
     team = tmp_path / "team"  # the team's repository: the reproduced smoke pipeline, committed and pushed
-    shutil.copytree(smoke_repo, team, ignore=shutil.ignore_patterns("mlflow.db", "mlruns", "mlartifacts", "checkpoints"))
-    (team / ".gitignore").write_text("__pycache__/\n/mlflow.db\n/mlruns/\n/mlartifacts/\n/checkpoints/\n/gate-artifacts/\n")
+    # the main pipeline only: the seed study (seeds/, its own dvc.yaml) is test_seeds.py's, run or not yet
+    copy_smoke_repo(smoke_built, team, ignore=_team_ignore)
+    with open(team / ".gitignore", "a") as fh:  # beside the entries DVC wrote for its outputs
+        fh.write("__pycache__/\n/mlflow.db\n/mlruns/\n/mlartifacts/\n/checkpoints/\n/gate-artifacts/\n")
     _with_remote(team, url + "smoke/")
     _git(["add", "-A"], team)
     _git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "smoke"], team)
@@ -262,8 +272,8 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert record["passed"] is True and record["stages_run"] == [] and record["error"] is None
     assert record["remote"] == f"shared ({url}smoke/)" and PASSWORD not in json.dumps(record)
     assert "Data and pipelines are up to date" in _dvc(["status"], clone).stdout
-    assert (clone / "models/policy.pt").read_bytes() == (smoke_repo / "models/policy.pt").read_bytes()
-    table = (smoke_repo / "reports/gate.md").read_text()
+    assert (clone / "models/policy.pt").read_bytes() == (team / "models/policy.pt").read_bytes()
+    table = (team / "reports/gate.md").read_text()
     assert table.strip() in summary.read_text() and "## edgedrive gate: PASS" in summary.read_text()
     assert (out / "gate.md").read_text() == table
     print(f"smoke outputs: push {push_s:.1f} s, pull {record['seconds']['pull']:.1f} s")

@@ -45,8 +45,8 @@ def test_unreachable_edge_node_fails_within_the_timeout():
     assert time.monotonic() - start < 3.0
 
 
-def test_lockstep_on_host_runtime_matches_the_host_baseline(smoke_repo):
-    cfg = _cfg(smoke_repo, runtime="host")
+def test_lockstep_on_host_runtime_matches_the_host_baseline(smoke_built):
+    cfg = _cfg(smoke_built, runtime="host")
     report = run_pil(cfg)
     assert report["runtime"] == "host" and not report["emulated"]
     assert len(report["episodes"]) == cfg.pil.episodes
@@ -57,8 +57,8 @@ def test_lockstep_on_host_runtime_matches_the_host_baseline(smoke_repo):
     assert report["distance_ratio"] == pytest.approx(1.0, abs=0.05)
 
 
-def test_realtime_mode_counts_deadline_misses(smoke_repo):
-    cfg = _cfg(smoke_repo, runtime="host")
+def test_realtime_mode_counts_deadline_misses(smoke_built):
+    cfg = _cfg(smoke_built, runtime="host")
     fast = dataclasses.replace(cfg, pil=dataclasses.replace(cfg.pil, mode="realtime", realtime_hz=20.0, episodes=1))
     report = run_pil(fast)
     row = report["episodes"][0]
@@ -67,7 +67,7 @@ def test_realtime_mode_counts_deadline_misses(smoke_repo):
     # ticks four times shorter than the emulated Pi's measured lock-step round trip: an answer cannot
     # arrive within the tick it was asked in, so it is dropped as stale (never applied a tick late), and
     # after pil.safe_after_ms without a fresh one the car brakes; the edge still answers: it is not lost
-    emulated = _cfg(smoke_repo, runtime="rootfs")
+    emulated = _cfg(smoke_built, runtime="rootfs")
     lockstep = dataclasses.replace(emulated, pil=dataclasses.replace(emulated.pil, episodes=1))
     measured = run_pil(lockstep)["latency"]["round_trip_ms_median"]
     hz = 4000.0 / measured
@@ -79,8 +79,8 @@ def test_realtime_mode_counts_deadline_misses(smoke_repo):
         assert row["safe_steps"] > 0, row
 
 
-def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypatch):
-    cfg = _cfg(smoke_repo, runtime="host", reply_timeout_s=5.0)
+def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_built, monkeypatch):
+    cfg = _cfg(smoke_built, runtime="host", reply_timeout_s=5.0)
     nodes: list[EdgeNode] = []
     original_start, original_request = EdgeNode.start, EdgeClient.request
 
@@ -104,24 +104,24 @@ def test_edge_node_killed_mid_episode_fails_with_the_reason(smoke_repo, monkeypa
     assert info.value.episode == 0 and info.value.steps == 2
 
 
-def test_pil_stage_on_the_emulated_pi_reports_emulated_timings(smoke_repo):
-    report = json.loads((smoke_repo / "metrics/pil.json").read_text())
+def test_pil_stage_on_the_emulated_pi_reports_emulated_timings(smoke_built):
+    report = json.loads((smoke_built / "metrics/pil.json").read_text())
     assert report["emulated"] and report["runtime"] == "rootfs"
     assert report["authenticated"] and report["edge"]["auth"] == "hmac-sha256-v1"
     assert {"loop_ms_median", "comm_ms_median", "edge_compute_ms_median", "serialise_ms_median"} <= set(report["latency"])
     assert len(report["per_episode_median_ms"]["loop"]) == len(report["episodes"]) >= 3
 
 
-def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_repo, tmp_path):
-    params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
+def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_built, tmp_path):
+    params = yaml.safe_load((smoke_built / "params.yaml").read_text())
     key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")  # remote: the key must be given
     params["edge"].update(runtime="remote", host="127.0.0.1", port=_closed_port(), connect_timeout_s=1.0,
                           key_file=str(key_file))
     for key, rel in params["paths"].items():
-        params["paths"][key] = str(smoke_repo / rel)
+        params["paths"][key] = str(smoke_built / rel)
     params["paths"]["metrics"] = str(tmp_path / "metrics")
     (tmp_path / "metrics").mkdir()
-    (tmp_path / "metrics/generate_dataset.json").write_text((smoke_repo / "metrics/generate_dataset.json").read_text())
+    (tmp_path / "metrics/generate_dataset.json").write_text((smoke_built / "metrics/generate_dataset.json").read_text())
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
     proc = _run([sys.executable, str(Path(__file__).resolve().parents[1] / "pipeline/pil.py")], cwd=tmp_path, env=env, timeout=120)

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import ROOT, _dvc, _run
+from conftest import ROOT, _dvc, _run, copy_smoke_repo
 from edgedrive.core.compose import compose_params
 
 pytestmark = pytest.mark.slow
@@ -142,11 +142,11 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     assert {"iterations.csv", "ppo_learning_curves.png", "train_ppo.json"} <= artifacts
 
 
-def test_replay_reproduces_every_recorded_episode(smoke_repo):
+def test_replay_reproduces_every_recorded_episode(smoke_built):
     """``python -m edgedrive.evaluate.replay`` drives generate_dataset's episodes again and finds the records."""
-    proc = _run([sys.executable, "-m", "edgedrive.evaluate.replay", "--last", "3"], cwd=smoke_repo, timeout=300)
+    proc = _run([sys.executable, "-m", "edgedrive.evaluate.replay", "--last", "3"], cwd=smoke_built, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    episodes = json.loads((smoke_repo / "metrics/generate_dataset.json").read_text())["episodes"]
+    episodes = json.loads((smoke_built / "metrics/generate_dataset.json").read_text())["episodes"]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("episode ")]
     assert len(lines) == len(episodes) and all("reproduces the record" in line for line in lines)
     for line, rec in zip(lines, episodes):
@@ -159,9 +159,9 @@ def test_second_repro_is_up_to_date(smoke_repo):
     assert "up to date" in (proc.stdout + proc.stderr).lower()
 
 
-def test_interrupted_train_ppo_leaves_outputs_and_resumes(smoke_repo, tmp_path):
+def test_interrupted_train_ppo_leaves_outputs_and_resumes(smoke_built, tmp_path):
     repo = tmp_path / "resume"
-    shutil.copytree(smoke_repo, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns", ".dvc"))
+    copy_smoke_repo(smoke_built, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns", ".dvc"))
     params = yaml.safe_load((repo / "params.yaml").read_text())
     params["ppo"]["total_frames"] = 256 * 12
     params["ppo"]["checkpoint_every_iterations"] = 1

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import _run
+from conftest import _run, copy_smoke_repo
 from edgedrive.edge import auth
 
 pytestmark = pytest.mark.slow
@@ -98,9 +98,9 @@ def _gate(repo: Path, url: str):
 
 
 @pytest.fixture(scope="module")
-def gated_on_server(smoke_repo, mlflow_server, tmp_path_factory):
+def gated_on_server(smoke_built, mlflow_server, tmp_path_factory):
     repo = tmp_path_factory.mktemp("gate-on-server") / "repo"
-    shutil.copytree(smoke_repo, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns"))
+    copy_smoke_repo(smoke_built, repo, ignore=shutil.ignore_patterns("mlflow.db", "mlruns"))
     proc = _gate(repo, mlflow_server)
     gate = json.loads((repo / "metrics/gate.json").read_text())
     assert proc.returncode == 0 and gate["passed"], proc.stderr[-2000:]  # the smoke candidate passes its gates

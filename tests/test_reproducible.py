@@ -30,20 +30,20 @@ def digests(root: Path, rel: str) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
-def test_training_stages_reproduce_byte_for_byte(smoke_repo, tmp_path):
-    params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
+def test_training_stages_reproduce_byte_for_byte(smoke_built, tmp_path):
+    params = yaml.safe_load((smoke_built / "params.yaml").read_text())
     assert params["ppo"]["num_workers"] == 2  # the multiprocess collector, as on the default config
     again = tmp_path / "again"
     again.mkdir()
     for name in ("pipeline", "src", "conf", "params.yaml"):
-        src = smoke_repo / name
+        src = smoke_built / name
         (shutil.copytree if src.is_dir() else shutil.copy)(src, again / name)
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{again / 'mlflow.db'}"}
     for stage in STAGES:
         proc = _run([sys.executable, f"pipeline/{stage}.py"], cwd=again, env=env)
         assert proc.returncode == 0, stage + ": " + proc.stderr[-3000:]
     for rel in OUTPUTS:
-        first, second = digests(smoke_repo, rel), digests(again, rel)
+        first, second = digests(smoke_built, rel), digests(again, rel)
         assert first and first == second, rel
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import _run
+from conftest import _run, copy_smoke_repo
 
 pytestmark = pytest.mark.slow
 
@@ -117,11 +117,11 @@ def mlflow_server(postgres, tmp_path_factory):
         proc.wait(timeout=30)
 
 
-def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow_server, postgres, smoke_repo, tmp_path):
+def test_smoke_pipeline_logs_runs_artifacts_and_models_to_the_team_server(mlflow_server, postgres, smoke_built, tmp_path):
     import mlflow
 
     repo = tmp_path / "repo"
-    shutil.copytree(smoke_repo, repo, symlinks=True)
+    copy_smoke_repo(smoke_built, repo, symlinks=True)
     shutil.rmtree(repo / "mlruns", ignore_errors=True)
     (repo / "mlflow.db").unlink(missing_ok=True)
     env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_server["uri"]}
