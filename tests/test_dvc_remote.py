@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import copy_smoke_repo
+from conftest import copy_smoke_repo, free_port
 from edgedrive.team import ci_gate, webdav_remote
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,17 +137,11 @@ def test_the_repositorys_remotes():
 # --- a real remote server --------------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def remote_server(tmp_path_factory):
     """The WebDAV remote on a free loopback port, serving a fresh folder; yields its URL and folder."""
     root = tmp_path_factory.mktemp("webdav-remote")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, webdav_remote.PASSWORD_ENV: PASSWORD}
     proc = subprocess.Popen([sys.executable, "-m", "edgedrive.team.webdav_remote", "--root", str(root),
                              "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import socket
 import sys
 import time
 from pathlib import Path
@@ -14,10 +13,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import _run
+from conftest import _run, free_port
 from edgedrive.core.config import from_dict
 from edgedrive.edge import auth
-from edgedrive.evaluate.edge_node import EdgeNode, client_for
+from edgedrive.evaluate.edge_node import EdgeNode
 from edgedrive.evaluate.pil import PilFailed, run_pil
 from edgedrive.evaluate.pil_client import EdgeClient, EdgeUnreachable
 
@@ -31,14 +30,8 @@ def _cfg(repo: Path, **edge):
     return dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, **edge))
 
 
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_unreachable_edge_node_fails_within_the_timeout():
-    client = EdgeClient("127.0.0.1", _closed_port(), connect_timeout_s=1.0, reply_timeout_s=1.0)
+    client = EdgeClient("127.0.0.1", free_port(), connect_timeout_s=1.0, reply_timeout_s=1.0)
     start = time.monotonic()
     with pytest.raises(EdgeUnreachable, match=r"not reachable within 1 s"):
         client.connect()
@@ -115,7 +108,7 @@ def test_pil_stage_on_the_emulated_pi_reports_emulated_timings(smoke_built):
 def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_built, tmp_path):
     params = yaml.safe_load((smoke_built / "params.yaml").read_text())
     key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")  # remote: the key must be given
-    params["edge"].update(runtime="remote", host="127.0.0.1", port=_closed_port(), connect_timeout_s=1.0,
+    params["edge"].update(runtime="remote", host="127.0.0.1", port=free_port(), connect_timeout_s=1.0,
                           key_file=str(key_file))
     for key, rel in params["paths"].items():
         params["paths"][key] = str(smoke_built / rel)

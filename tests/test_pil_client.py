@@ -42,6 +42,7 @@ from edgedrive.evaluate.pil import (
 from edgedrive.evaluate.pil_client import EdgeAuthFailed, EdgeBusy, EdgeClient, EdgeDead, EdgeMismatch, Reply
 from edgedrive.sim.env import OUTCOMES
 from edgedrive.core.stage import StageError
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
@@ -612,12 +613,6 @@ def _malformed_error_after(answers: int):
     return script
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _fake_on(tmp_path: Path, script, port: int) -> FakeEdge:
     """A fake remote edge holding the config's key and serving the bundle's models."""
     return FakeEdge(script, key=auth.load_key(tmp_path / "keys" / "pil.key"), info=_bundle_info(tmp_path), port=port)
@@ -627,7 +622,7 @@ def _fake_on(tmp_path: Path, script, port: int) -> FakeEdge:
 def test_realtime_pil_fails_with_the_reason_on_a_malformed_error_reply(tmp_path, monkeypatch):
     """Defect 5 end to end: the real-time loop turns it into a recorded stage failure, with MLflow tags."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    port = _free_port()
+    port = free_port()
     cfg = _pil_cfg(tmp_path, port)
     _fake_on(tmp_path, _malformed_error_after(3), port)
     with pytest.raises(PilFailed, match=r"episode 0 failed after 3 steps: .*malformed ERROR reply") as info:
@@ -650,7 +645,7 @@ def test_realtime_pil_fails_with_the_reason_on_a_malformed_error_reply(tmp_path,
 def test_an_edge_lost_in_realtime_fails_the_run_with_the_episode_recorded(tmp_path):
     """A lane-keeping edge goes silent after 3 answers at 5 Hz: the last action is held for
     safe_after_ms, then the car brakes (a wide speed band keeps the episode going), then it is lost."""
-    port = _free_port()
+    port = free_port()
     cfg = _pil_cfg(tmp_path, port, realtime_hz=5.0, abort_after_s=1.0)
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, min_speed_kmh=2.0))
 
@@ -672,7 +667,7 @@ def test_an_edge_lost_in_realtime_fails_the_run_with_the_episode_recorded(tmp_pa
 
 
 def test_run_pil_refuses_an_edge_serving_other_models(tmp_path):
-    port = _free_port()
+    port = free_port()
     cfg = _pil_cfg(tmp_path, port, mode="lockstep")
     FakeEdge(lambda e: (e.handshake(), e.until_closed()), key=auth.load_key(cfg.edge.key_file),
              info={**_bundle_info(tmp_path), "actor_sha256": "0" * 64}, port=port)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -23,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import _run, copy_smoke_repo
+from conftest import _run, copy_smoke_repo, free_port
 from edgedrive.edge import auth
 
 pytestmark = pytest.mark.slow
@@ -33,16 +32,10 @@ FIGURES = ("emulated.rmse_vs_fp32", "host.inference_ms", "emulated.inference_ms"
            "pi4_estimated.ms_pessimistic", "bundle.size_bytes")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory):
     root = tmp_path_factory.mktemp("mlflow-server")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     proc = subprocess.Popen(
         [

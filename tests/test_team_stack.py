@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,17 +21,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import _run, copy_smoke_repo
+from conftest import _run, copy_smoke_repo, free_port
 
 pytestmark = pytest.mark.slow
 
 STAGES = ("train_vae", "gate")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _postgres_bin() -> Path:
@@ -73,7 +66,7 @@ def postgres(tmp_path_factory):
     init = _run([*as_pg, str(bindir / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8"],
                 cwd="/", timeout=120)
     assert init.returncode == 0, init.stderr
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen([*as_pg, str(bindir / "postgres"), "-D", str(data), "-p", str(port), "-k", str(sock),
                              "-c", "listen_addresses=127.0.0.1"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -94,7 +87,7 @@ def postgres(tmp_path_factory):
 def mlflow_server(postgres, tmp_path_factory):
     """``mlflow server`` on PostgreSQL with proxied artifacts (--serve-artifacts), as docker/compose.yaml runs it."""
     artifacts = tmp_path_factory.mktemp("mlartifacts")
-    port = _free_port()
+    port = free_port()
     cmd = [str(Path(sys.executable).parent / "mlflow"), "server", "--backend-store-uri", postgres["uri"],
            "--serve-artifacts", "--artifacts-destination", str(artifacts), "--host", "127.0.0.1", "--port", str(port),
            "--workers", "1"]
