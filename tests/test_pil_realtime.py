@@ -9,7 +9,7 @@ import pytest
 
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.evaluate.pil_realtime import markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
+from edgedrive.evaluate.pil_realtime import counted, markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
 
 
 def _report(rows, distance_ratio=0.5, reward_ratio=0.25):
@@ -59,6 +59,10 @@ STALL_ROW = {"outcome": "route_complete", "steps": 440, "safe_steps": 8, "first_
              "blind_distance_m": 9.25, "distance_m": 500.4, "deadline_misses": 11, "stale_replies": 1}
 
 
+def test_counted_is_singular_for_exactly_one() -> None:
+    assert [counted(n, "step") for n in (0, 1, 2)] == ["0 steps", "1 step", "2 steps"]
+
+
 def test_stall_trial_row_and_line() -> None:
     cfg = _cfg()
     stall = summarise_stall({"episodes": [STALL_ROW], "stall": {"episodes_stalled": 1}}, cfg)
@@ -66,7 +70,9 @@ def test_stall_trial_row_and_line() -> None:
     assert stall["safe_steps"] == 8 and stall["first_safe_after_s"] == 0.6 and stall["blind_distance_m"] == 9.25
     assert stall_line(stall) == (
         "Stall trial at 5 Hz, the edge frozen for 2 s after 20 s: the safe action 0.60 s after the last fresh "
-        "answer, for 8 steps; 9.2 m driven blind, 1 stale answers dropped; the episode ended route_complete after 500.4 m.")
+        "answer, for 8 steps; 9.2 m driven blind, 1 stale answer dropped; the episode ended route_complete after 500.4 m.")
+    one = summarise_stall({"episodes": [{**STALL_ROW, "safe_steps": 1, "stale_replies": 2}], "stall": {"episodes_stalled": 1}}, cfg)
+    assert "for 1 step;" in stall_line(one) and "2 stale answers dropped" in stall_line(one)
     early = summarise_stall({"episodes": [{**STALL_ROW, "outcome": "off_lane", "steps": 40, "safe_steps": 0,
                                             "first_safe_after_s": float("nan")}], "stall": {"episodes_stalled": 0}}, cfg)
     assert stall_line(early).endswith("the episode ended (off_lane, 40 steps) before the stall.")

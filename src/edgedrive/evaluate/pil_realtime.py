@@ -123,6 +123,11 @@ def stall_trial(cfg: Config) -> dict:
     return row
 
 
+def counted(n: int, noun: str) -> str:
+    """``1 step``, ``2 steps``, ``0 steps``: a count and its noun, singular for exactly one."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def stall_line(stall: dict | None) -> str:
     if stall is None:
         return "Stall trial: none."
@@ -131,12 +136,12 @@ def stall_line(stall: dict | None) -> str:
     head = (f"Stall trial at {stall['rate_hz']:g} Hz, the edge frozen for {stall['stall_s']:g} s "
             f"after {stall['stall_after_s']:g} s: ")
     if not stall["stalled"]:
-        return head + f"the episode ended ({stall['outcome']}, {stall['steps']} steps) before the stall."
+        return head + f"the episode ended ({stall['outcome']}, {counted(stall['steps'], 'step')}) before the stall."
     first = stall["first_safe_after_s"]
-    safe = (f"the safe action {first:.2f} s after the last fresh answer, for {stall['safe_steps']} steps"
+    safe = (f"the safe action {first:.2f} s after the last fresh answer, for {counted(stall['safe_steps'], 'step')}"
             if np.isfinite(first) else "no safe action")
-    return (head + f"{safe}; {stall['blind_distance_m']:.1f} m driven blind, {stall['stale_replies']} stale answers "
-            f"dropped; the episode ended {stall['outcome']} after {stall['distance_m']:.1f} m.")
+    return (head + f"{safe}; {stall['blind_distance_m']:.1f} m driven blind, "
+            f"{counted(stall['stale_replies'], 'stale answer')} dropped; the episode ended {stall['outcome']} after {stall['distance_m']:.1f} m.")
 
 
 def markdown(rates: list[dict], precision: str, label: str, safe_after_ms: float, stall: dict | None = None) -> str:
