@@ -37,6 +37,7 @@ DVC_OUTPUT = """\
 Stage 'collect' didn't change, skipping
 Running stage 'quantize':
 > python pipeline/quantize.py
+Stage 'edge_eval' is cached - skipping run, checking out outputs
 Running stage 'gate':
 > python pipeline/gate.py
 ERROR: failed to reproduce 'gate': failed to run: python pipeline/gate.py, exited with 1
@@ -46,6 +47,7 @@ ERROR: failed to reproduce 'gate': failed to run: python pipeline/gate.py, exite
 def test_the_stages_run_and_the_failed_one_are_read_from_dvcs_output():
     assert ci_gate.stages_run(DVC_OUTPUT) == ["quantize", "gate"]
     assert ci_gate.failed_stage(DVC_OUTPUT) == "gate"
+    assert ci_gate.stages_restored(DVC_OUTPUT) == ["edge_eval"]
     assert ci_gate.stages_run("Data and pipelines are up to date.\n") == []
     assert ci_gate.failed_stage("Data and pipelines are up to date.\n") is None
 
@@ -74,8 +76,9 @@ def test_the_summary_says_the_verdict_the_table_the_stages_and_the_times():
     assert none.exit_code == ci_gate.NO_VERDICT
     text = ci_gate.summary_markdown(none, "| stale table |")
     assert "no verdict" in text and "could not gate" in text and "stale table" not in text
-    assert "none (every output came from the remote)" in ci_gate.summary_markdown(
-        ci_gate.JobRecord(remote="r", passed=True), "t")
+    assert "Stages re-run by `dvc repro`: none." in ci_gate.summary_markdown(ci_gate.JobRecord(remote="r", passed=True), "t")
+    restored = ci_gate.summary_markdown(ci_gate.JobRecord(remote="r", passed=True, stages_restored=["edge_eval"]), "t")
+    assert "run cache" in restored and "`edge_eval`" in restored
 
 
 def _dvc_repo(path: Path) -> Path:
@@ -263,7 +266,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
                          cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
     record = json.loads((out / "ci_gate.json").read_text())
     assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
-    assert record["passed"] is True and record["stages_run"] == [] and record["error"] is None
+    assert record["passed"] is True and record["stages_run"] == record["stages_restored"] == [] and record["error"] is None
     assert record["remote"] == f"shared ({url}smoke/)" and PASSWORD not in json.dumps(record)
     assert "Data and pipelines are up to date" in _dvc(["status"], clone).stdout
     assert (clone / "models/policy.pt").read_bytes() == (team / "models/policy.pt").read_bytes()

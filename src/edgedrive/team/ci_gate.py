@@ -45,6 +45,7 @@ class JobRecord:
 
     remote: str
     stages_run: list[str] = field(default_factory=list)
+    stages_restored: list[str] = field(default_factory=list)  # out of date, outputs from DVC's run cache
     failed_stage: str | None = None
     passed: bool | None = None  # None: no verdict was reached
     seconds: dict[str, float] = field(default_factory=dict)  # pull, repro, push: wall time, this runner
@@ -61,11 +62,18 @@ class JobRecord:
 
 _RUNNING = re.compile(r"^Running stage '([^']+)'", re.MULTILINE)
 _FAILED = re.compile(r"failed to reproduce '([^']+)'")
+_RESTORED = re.compile(r"^Stage '([^']+)' is cached - skipping run", re.MULTILINE)
 
 
 def stages_run(dvc_output: str) -> list[str]:
     """The stages ``dvc repro`` ran, in order, from its output (``Running stage 'X':``)."""
     return _RUNNING.findall(dvc_output)
+
+
+def stages_restored(dvc_output: str) -> list[str]:
+    """The out-of-date stages whose outputs ``dvc repro`` took from its run cache instead of running them
+    (``Stage 'X' is cached - skipping run, checking out outputs``)."""
+    return _RESTORED.findall(dvc_output)
 
 
 def failed_stage(dvc_output: str) -> str | None:
@@ -94,8 +102,11 @@ def summary_markdown(record: JobRecord, gate_table: str | None) -> str:
         lines += [f"**The job could not gate:** {record.error}", ""]
     if gate_table and record.passed is not None:
         lines += [gate_table.strip(), ""]
-    ran = ", ".join(f"`{s}`" for s in record.stages_run) or "none (every output came from the remote)"
+    ran = ", ".join(f"`{s}`" for s in record.stages_run) or "none"
     lines.append(f"Stages re-run by `dvc repro`: {ran}.")
+    if record.stages_restored:
+        lines.append("Restored from DVC's run cache (out of date, the same inputs seen before): "
+                     + ", ".join(f"`{s}`" for s in record.stages_restored) + ".")
     if record.failed_stage:
         lines.append(f"`dvc repro` stopped at `{record.failed_stage}`.")
     times = ", ".join(f"{step} {seconds:.1f} s" for step, seconds in record.seconds.items())
@@ -190,6 +201,7 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
                                "trained outputs, or cannot be reached (see dvc.log)")
             repro = _timed(record, "repro", ["repro", *repro_args], repo, log)
             record.stages_run = stages_run(repro.stdout)
+            record.stages_restored = stages_restored(repro.stdout)
             record.failed_stage = failed_stage(repro.stdout) if repro.returncode else None
             # the verdict of this checkout: written by this repro's gate, or, when nothing re-ran, the
             # committed one of the very outputs that were pulled
