@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -188,9 +189,17 @@ def test_push_and_pull_through_the_server_and_a_wrong_password_is_refused(remote
     assert refused.returncode != 0
     assert "401" in refused.stderr or "do not exist neither locally nor on remote" in refused.stderr
     assert not (repo / "data/blob.bin").exists()
+    # the gate job names the refusal before it pulls
+    record = ci_gate.run_job(repo, "shared", tmp_path / "refused", environ={})
+    assert record.exit_code == ci_gate.NO_VERDICT and "refused the job" in record.error and "401" in record.error
+    assert "pull" not in record.seconds and "wrong" not in json.dumps(asdict(record))
     _with_remote(repo, url + "push-pull/")
     assert _dvc(["pull"], repo).returncode == 0
     assert (repo / "data/blob.bin").read_bytes() == payload
+    (root / "empty").mkdir()
+    _with_remote(repo, url + "empty/nothing-here/")
+    record = ci_gate.run_job(repo, "shared", tmp_path / "empty", environ={})
+    assert "holds nothing at" in record.error
 
 
 def test_the_team_remote_sends_its_requests_to_the_endpoint_the_environment_gives(tmp_path):

@@ -162,6 +162,22 @@ def remote_url(repo: Path, name: str) -> str:
     return Config(dvc_dir=str(repo / ".dvc"))["remote"][name]["url"]
 
 
+def probe_remote(repo: Path, name: str) -> None:
+    """List the remote's top folder, so refused credentials or an unreachable server are named as such
+    (DVC's pull reports a 401 on a read as files the remote lacks)."""
+    from dvc.repo import Repo
+
+    with Repo(str(repo)) as dvc_repo:
+        remote = dvc_repo.cloud.get_remote(name)
+        try:
+            remote.fs.ls(remote.path, detail=False)
+        except FileNotFoundError:
+            raise JobError(f"the DVC remote {name} holds nothing at {remote_url(repo, name)}: push to it first") from None
+        except Exception as exc:  # the filesystems' own errors: HTTP, botocore, SSH
+            raise JobError(f"the DVC remote {name} ({remote_url(repo, name)}) refused the job or cannot be "
+                           f"reached: {type(exc).__name__}: {exc}") from None
+
+
 class JobError(Exception):
     """The job cannot reach a verdict; the message says why."""
 
@@ -193,8 +209,9 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
     with open(out / "dvc.log", "w") as log:
         try:
             name = configure_remote(repo, remote, environ)
-            gate_json, gate_md = gate_paths(repo)
             record.remote = f"{name} ({remote_url(repo, name)})"
+            probe_remote(repo, name)
+            gate_json, gate_md = gate_paths(repo)
             pull = _timed(record, "pull", ["pull", "-r", name, *(["--allow-missing"] if allow_missing else [])], repo, log)
             if pull.returncode != 0:
                 raise JobError(f"dvc pull from {name} failed (exit {pull.returncode}): the remote lacks the "
