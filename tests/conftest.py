@@ -145,6 +145,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "smoke_repo" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("smoke_pipeline"))
+    # that process starts on the pipeline at once (it builds it), the other on the tests that need no
+    # pipeline, and the readers come last, when it is built: no process waits idle on the build
+    def order(item) -> int:
+        names = getattr(item, "fixturenames", ())
+        return 0 if "smoke_repo" in names else 2 if "smoke_built" in names else 1
+
+    items.sort(key=order)
 
 
 def pytest_configure(config):

@@ -213,17 +213,24 @@ def test_the_team_remote_sends_its_requests_to_the_endpoint_the_environment_give
     with socket.socket() as listener:
         listener.bind(("127.0.0.1", 0))
         listener.listen(1)
-        listener.settimeout(120)
         port = listener.getsockname()[1]
         env = {**os.environ, "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "k",
                "AWS_SECRET_ACCESS_KEY": "s", "AWS_MAX_ATTEMPTS": "1"}
         push = subprocess.Popen([sys.executable, "-m", "dvc", "push"], cwd=repo, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        conn, _ = listener.accept()
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        listener.settimeout(1)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                conn, _ = listener.accept()
+                break
+            except TimeoutError:
+                assert push.poll() is None, "dvc push ended without a request: " + push.stdout.read()[-2000:]
+                assert time.monotonic() < deadline, "no request from dvc push in 120 s"
         with conn:
             conn.settimeout(30)
             first = conn.recv(4096).decode("latin-1").split("\r\n")
-    push.wait(timeout=300)
+    push.communicate(timeout=300)
     assert push.returncode != 0  # the listener is not an S3 server
     method, path, _ = first[0].split(" ")
     assert method in ("HEAD", "GET", "PUT") and path.startswith("/edgedrive")
