@@ -91,3 +91,32 @@ def test_runs_nested_in_a_stage_carry_the_key_of_the_parent_it_joined(tmp_path):
     tracking.pipeline_origin.cache_clear()
     later = _proc(tmp_path / "p", 1_700_000_001)
     assert tracking.pipeline_tags(later) == {tracking.PIPELINE_TAG: key}  # joined, not its own reading
+
+
+def test_a_stage_that_fails_leaves_a_failed_run_that_says_why(tmp_path, monkeypatch):
+    """Someone browsing MLflow sees why a stage failed (edge_count's refused count, say), not only FAILED;
+    a reason the stage set itself (pil's) is kept."""
+    import mlflow
+
+    from edgedrive.core.compose import compose_params
+    from edgedrive.core.config import from_dict
+    from edgedrive.core.stage import StageError
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.chdir(tmp_path)
+    cfg = from_dict(compose_params(["experiment=smoke"]))
+    with pytest.raises(StageError):
+        with tracking.stage_run("edge_count", cfg):
+            raise StageError("fp16 actor: guest instruction counts of the 3 processes differ by 1.357 %")
+    with pytest.raises(StageError):
+        with tracking.stage_run("pil", cfg):
+            mlflow.set_tag("failure_reason", "the edge went silent")
+            raise StageError("episode 0 failed")
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    runs = {r.data.tags["stage"]: r for r in client.search_runs(
+        [client.get_experiment_by_name(cfg.tracking.experiment).experiment_id], f"tags.`{tracking.KIND_TAG}` = 'stage'")}
+    assert runs["edge_count"].info.status == "FAILED"
+    assert runs["edge_count"].data.tags["failure_reason"] == (
+        "StageError: fp16 actor: guest instruction counts of the 3 processes differ by 1.357 %")
+    assert runs["pil"].data.tags["failure_reason"] == "the edge went silent"

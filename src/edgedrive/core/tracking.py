@@ -165,4 +165,11 @@ def stage_run(stage: str, cfg: Config, extra_tags: dict[str, str] | None = None)
         items = list(params.items())
         for i in range(0, len(items), 100):  # MLflow caps a batch at 100 params
             mlflow.log_params(dict(items[i : i + 100]))
-        yield run
+        try:
+            yield run
+        except Exception as exc:
+            # the run ends FAILED (mlflow.start_run's own exit); say why, where someone browsing it looks,
+            # unless the stage named a reason itself (pil)
+            if "failure_reason" not in mlflow.get_run(run.info.run_id).data.tags:
+                mlflow.set_tag("failure_reason", f"{type(exc).__name__}: {exc}"[:5000])
+            raise
