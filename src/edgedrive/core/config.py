@@ -570,8 +570,9 @@ class Pi4CpiConfig:
 
 @dataclass
 class EdgeCostConfig:
-    """The edge_count stage: guest instruction counts of every precision's bundle under qemu (exact, the
-    host's load cannot move them) and the Raspberry Pi 4 latency they imply (docs/pi4-cost-model.md)."""
+    """The edge_count stage: guest instruction counts of every precision's bundle under qemu (the host's
+    speed does not enter them; the processes must agree within max_spread) and the Raspberry Pi 4
+    latency they imply (docs/pi4-cost-model.md)."""
 
     processes: int
     """Counted guest processes per precision (>= 3: the spread across processes is a check)."""

@@ -34,8 +34,8 @@ log = logging.getLogger(__name__)
 
 PRECISIONS = bundle.PRECISIONS
 REPO_SRC = SRC_DIR
-LABEL = ("guest arm64 instructions per frame under qemu-user (Cortex-A72), 1 onnxruntime thread: exact, "
-         "independent of the host's load")
+LABEL = ("guest arm64 instructions per frame under qemu-user (Cortex-A72), 1 onnxruntime thread: the host's "
+         "speed does not enter it; its processes agree within edge_cost.max_spread or the stage fails")
 PI4_LABEL = "estimated Pi 4 = guest instructions x CPI band / clock (docs/pi4-cost-model.md): an estimate, not a Pi measurement"
 
 

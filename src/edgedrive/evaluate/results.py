@@ -146,7 +146,7 @@ def inference(root: Path) -> str:
     label = e["label"]
     lines = [
         "**Table 5.5: encoder + actor inference per frame** (`metrics/edge_count.json`, `metrics/edge_eval.json`). "
-        "Estimated Pi 4 = guest arm64 instructions counted under qemu (exact, the host's load cannot move them) × "
+        "Estimated Pi 4 = guest arm64 instructions counted under qemu (the host's speed does not enter them) × "
         f"a cycles-per-instruction band / {c['clock_ghz']} GHz, calibrated as `{c['calibration']}` and "
         f"docs/pi4-cost-model.md explain; {label} = wall time of qemu-user arm64 Cortex-A72 on this x86 host, "
         "informational (it moves with the host's load and inflates float work).",

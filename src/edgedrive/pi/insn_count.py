@@ -1,5 +1,5 @@
-"""Guest instruction counts under qemu: what an inference costs on the emulated Pi, independent of the
-host's load.
+"""Guest instruction counts under qemu: what an inference costs on the emulated Pi, a figure the host's
+speed does not enter (how closely the processes of one count agree: docs/deployment.md, "How exact").
 
 The emulated Pi's wall time measures how fast this x86 host translates arm64 code, and moves with the
 host's load. The number of arm64 instructions an inference executes does not: qemu's TCG plugin
