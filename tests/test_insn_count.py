@@ -202,20 +202,3 @@ def test_without_setarch_the_count_runs_as_before_and_says_so(monkeypatch, caplo
         assert "randomisation cannot be turned off" in caplog.text
     finally:
         insn_count._layout_prefix.cache_clear()
-
-
-def test_a_region_counts_its_own_thread_not_the_others(counter):
-    """Per-vCPU counters: a guest thread's loop inside the main thread's region is not the region's cost
-    (onnxruntime starts such a thread; the shared counter counted it now and then)."""
-    prefix, rootfs, plugin = counter
-    loop = "def work():\n    s = 0\n    for i in range(200000):\n        s += i * i\n"
-    own = [GUEST_PYTHON, "-c", "from edgedrive.pi.insn_count import mark\n" + loop + "mark(3, False)\nwork()\nmark(3, True)\n"]
-    other = [GUEST_PYTHON, "-c", "import threading\nfrom edgedrive.pi.insn_count import mark\n" + loop +
-             "mark(3, False)\nt = threading.Thread(target=work)\nt.start()\nt.join()\nmark(3, True)\n"]
-    (own_count,) = insn_count.count(prefix, rootfs, plugin, own, GUEST_ENV).regions[3]
-    (other_count,) = insn_count.count(prefix, rootfs, plugin, other, GUEST_ENV).regions[3]
-    assert other_count < own_count / 5, (own_count, other_count)
-    closed_elsewhere = [GUEST_PYTHON, "-c", "import threading\nfrom edgedrive.pi.insn_count import mark\nmark(3, False)\n"
-                        "t = threading.Thread(target=mark, args=(3, True))\nt.start()\nt.join()\n"]
-    with pytest.raises(CountError, match="another thread"):
-        insn_count.count(prefix, rootfs, plugin, closed_elsewhere, GUEST_ENV)

@@ -15,10 +15,10 @@ CPU detection crashes on the host's x86 one). Guest paths that do not exist unde
 through to the host's, so the guest reads the checkout's sources and the bundles where they are.
 
 What moves a count: the process's environment and argv (the guest's stack layout and the libc's
-start-up), the memory layout (qemu-user puts the guest's mappings where the host's mmap does), and other guest
-threads: ``import onnxruntime`` starts one, so the plugin counts per vCPU and a region counts its own
-thread only. :func:`count` runs the guest with a fixed, minimal environment and the host's
-address-space randomisation off (:func:`fixed_layout`); count with one onnxruntime thread.
+start-up), the host's address-space randomisation (qemu-user puts the guest's mappings where the host's
+mmap does, and alignment-dependent loops follow), and threads (qemu 7.2's inline counter is shared by
+all vCPUs). :func:`count` runs the guest with a fixed, minimal environment and randomisation off
+(:func:`fixed_layout`); count with one onnxruntime thread.
 
 The guest imports this module for :func:`mark`, so it imports only the standard library at the top;
 what the host side needs beyond that is imported where it is used.
@@ -240,10 +240,12 @@ def _layout_prefix() -> tuple[str, ...]:
 
 
 def fixed_layout(cmd: Sequence[str]) -> list[str]:
-    """``cmd`` with the host's address-space randomisation off, so that qemu-user (which puts the guest's
-    mappings where the host's mmap does) gives the guest the same memory layout in every process. On
-    its own it did not stop the drift between processes (docs/deployment.md, "How exact"): counting
-    per guest thread did."""
+    """``cmd`` with the host's address-space randomisation off, so the guest's memory layout is the same
+    in every process. qemu-user places the guest's mappings where the host's mmap puts them, so with
+    randomisation on, each process's buffers sit differently and alignment-dependent code paths (copy
+    and SIMD loop heads) run more or fewer instructions: on a small fp16 actor one process in eight
+    came out 0.47 % lighter (and in CI 0.8 % and 1.36 %), against 7 instructions in 117,099 with
+    randomisation off (docs/deployment.md, "How exact")."""
     return [*_layout_prefix(), *cmd]
 
 

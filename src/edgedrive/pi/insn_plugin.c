@@ -7,13 +7,9 @@
  *
  * Markers: the guest calls lseek(-1, EDGEDRIVE_MARK | (tag << 1) | end, SEEK_SET); the kernel answers
  * EBADF and nothing else happens. end = 0 opens region `tag`, end = 1 closes it and records the
- * instructions the marking thread executed since it opened. One counter per vCPU (in qemu-user, per
- * guest thread), added to by a callback at the start of every translation block the thread runs, so a
- * region counts its own thread only. qemu 7.2's inline counter (plugin API v1) is one for all vCPUs,
- * and `import onnxruntime` starts a native thread in the guest: with the inline counter, one process
- * in ten of a small fp16 bundle came out 0.36 % heavier (up to 1.4 % in CI), against 0.016 % across
- * ten with this one (docs/deployment.md, "How exact"). A region opened on one thread and closed on
- * another is an error.
+ * instructions executed since it opened. One counter, added to inline at the start of every
+ * translation block: exact for one guest thread (qemu 7.2's inline counter is shared by all vCPUs,
+ * so count with one thread).
  *
  * Arguments: out=PATH (required): at exit, one line per closed region, "tag count", in order, then
  * "total count" (every instruction the process executed).
@@ -30,11 +26,9 @@
 EXPORT int qemu_plugin_version = 1;
 
 #define MAX_TAGS 256
-#define MAX_VCPUS 4096 /* guest threads over the process's life: each new thread takes the next index */
 
-static uint64_t insns[MAX_VCPUS];
+static uint64_t insns;
 static uint64_t opened[MAX_TAGS];
-static unsigned int opened_on[MAX_TAGS];
 static bool is_open[MAX_TAGS];
 static struct record {
     uint32_t tag;
@@ -44,25 +38,16 @@ static size_t n_records, cap_records;
 static char *out_path;
 static const char *error;
 
-static void on_exec(unsigned int vcpu, void *userdata)
-{
-    if (vcpu < MAX_VCPUS) {
-        insns[vcpu] += (uintptr_t)userdata; /* each vCPU's callbacks run on its own thread: no race */
-    } else {
-        error = "more guest threads than the counter holds";
-    }
-}
-
 static void on_translate(qemu_plugin_id_t id, struct qemu_plugin_tb *tb)
 {
     (void)id;
-    qemu_plugin_register_vcpu_tb_exec_cb(tb, on_exec, QEMU_PLUGIN_CB_NO_REGS, (void *)(uintptr_t)qemu_plugin_tb_n_insns(tb));
+    qemu_plugin_register_vcpu_tb_exec_inline(tb, QEMU_PLUGIN_INLINE_ADD_U64, &insns, qemu_plugin_tb_n_insns(tb));
 }
 
 static void on_syscall(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint64_t a1, uint64_t a2,
                        uint64_t a3, uint64_t a4, uint64_t a5, uint64_t a6, uint64_t a7, uint64_t a8)
 {
-    (void)id; (void)a3; (void)a4; (void)a5; (void)a6; (void)a7; (void)a8;
+    (void)id; (void)vcpu; (void)a3; (void)a4; (void)a5; (void)a6; (void)a7; (void)a8;
     if (num != AARCH64_LSEEK || a1 != UINT64_MAX || (a2 & MARK_MASK) != EDGEDRIVE_MARK) {
         return;
     }
@@ -72,22 +57,13 @@ static void on_syscall(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint
         error = "marker tag out of range";
         return;
     }
-    if (vcpu >= MAX_VCPUS) {
-        error = "more guest threads than the counter holds";
-        return;
-    }
     if (!end) {
-        opened[tag] = insns[vcpu];
-        opened_on[tag] = vcpu;
+        opened[tag] = insns;
         is_open[tag] = true;
         return;
     }
     if (!is_open[tag]) {
         error = "a region was closed that was never opened";
-        return;
-    }
-    if (opened_on[tag] != vcpu) {
-        error = "a region was closed on another thread than it was opened on";
         return;
     }
     is_open[tag] = false;
@@ -100,7 +76,7 @@ static void on_syscall(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint
         }
         records = grown;
     }
-    records[n_records++] = (struct record){(uint32_t)tag, insns[vcpu] - opened[tag]};
+    records[n_records++] = (struct record){(uint32_t)tag, insns - opened[tag]};
 }
 
 static void on_atexit(qemu_plugin_id_t id, void *userdata)
@@ -117,11 +93,7 @@ static void on_atexit(qemu_plugin_id_t id, void *userdata)
     for (size_t i = 0; i < n_records; i++) {
         fprintf(out, "%u %llu\n", records[i].tag, (unsigned long long)records[i].count);
     }
-    uint64_t total = 0;
-    for (size_t i = 0; i < MAX_VCPUS; i++) {
-        total += insns[i];
-    }
-    fprintf(out, "total %llu\n", (unsigned long long)total);
+    fprintf(out, "total %llu\n", (unsigned long long)insns);
     fclose(out);
 }
 
