@@ -180,25 +180,3 @@ def test_check_qemu_names_a_qemu_without_plugins(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     with pytest.raises(CountError, match="not found"):
         insn_count.check_qemu()
-
-
-def test_counted_guests_run_with_the_same_memory_layout_every_time():
-    """Address-space randomisation moved counts by up to 1.4 % between processes (docs/deployment.md,
-    "How exact"): every counted qemu runs under setarch --addr-no-randomize, which works here."""
-    cmd = insn_count.fixed_layout(["qemu-aarch64", "prog"])
-    assert cmd[-2:] == ["qemu-aarch64", "prog"]
-    assert cmd[:-2] and Path(cmd[0]).name == "setarch" and "--addr-no-randomize" in cmd
-    # the prefix turns randomisation off for real: the kernel reports the personality flag
-    flags = subprocess.run([*cmd[:-2], "cat", "/proc/self/personality"], capture_output=True, text=True, timeout=30)
-    assert int(flags.stdout, 16) & 0x0040000  # ADDR_NO_RANDOMIZE
-
-
-def test_without_setarch_the_count_runs_as_before_and_says_so(monkeypatch, caplog):
-    monkeypatch.setattr(insn_count.shutil, "which", lambda name: None)
-    insn_count._layout_prefix.cache_clear()
-    try:
-        with caplog.at_level("WARNING"):
-            assert insn_count.fixed_layout(["qemu-aarch64"]) == ["qemu-aarch64"]
-        assert "randomisation cannot be turned off" in caplog.text
-    finally:
-        insn_count._layout_prefix.cache_clear()

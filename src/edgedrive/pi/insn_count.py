@@ -15,10 +15,8 @@ CPU detection crashes on the host's x86 one). Guest paths that do not exist unde
 through to the host's, so the guest reads the checkout's sources and the bundles where they are.
 
 What moves a count: the process's environment and argv (the guest's stack layout and the libc's
-start-up), the host's address-space randomisation (qemu-user puts the guest's mappings where the host's
-mmap does, and alignment-dependent loops follow), and threads (qemu 7.2's inline counter is shared by
-all vCPUs). :func:`count` runs the guest with a fixed, minimal environment and randomisation off
-(:func:`fixed_layout`); count with one onnxruntime thread.
+start-up), and threads (qemu 7.2's inline counter is shared by all vCPUs). :func:`count` runs the
+guest with a fixed, minimal environment; count with one onnxruntime thread.
 
 The guest imports this module for :func:`mark`, so it imports only the standard library at the top;
 what the host side needs beyond that is imported where it is used.
@@ -26,11 +24,8 @@ what the host side needs beyond that is imported where it is used.
 
 from __future__ import annotations
 
-import functools
 import hashlib
-import logging
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -224,31 +219,6 @@ def guest_file(rootfs: Path, guest_path: str, max_links: int = 40) -> Path:
     return path
 
 
-@functools.cache
-def _layout_prefix() -> tuple[str, ...]:
-    """``setarch <machine> --addr-no-randomize``, if this host lets a process turn address-space
-    randomisation off (a container's default seccomp profile may not): the prefix of every counted
-    qemu, else nothing (and a warning)."""
-    setarch = shutil.which("setarch")
-    prefix = (setarch, platform.machine(), "--addr-no-randomize") if setarch else ()
-    if prefix and subprocess.run([*prefix, "true"], capture_output=True).returncode == 0:
-        return prefix
-    logging.getLogger(__name__).warning(
-        "address-space randomisation cannot be turned off here (setarch): guest instruction counts of "
-        "one bundle may differ from process to process by up to about 1 %")
-    return ()
-
-
-def fixed_layout(cmd: Sequence[str]) -> list[str]:
-    """``cmd`` with the host's address-space randomisation off, so the guest's memory layout is the same
-    in every process. qemu-user places the guest's mappings where the host's mmap puts them, so with
-    randomisation on, each process's buffers sit differently and alignment-dependent code paths (copy
-    and SIMD loop heads) run more or fewer instructions: on a small fp16 actor one process in eight
-    came out 0.47 % lighter (and in CI 0.8 % and 1.36 %), against 7 instructions in 117,099 with
-    randomisation off (docs/deployment.md, "How exact")."""
-    return [*_layout_prefix(), *cmd]
-
-
 def run_guest(prefix: Path, rootfs: Path, plugin: Path | None, argv: Sequence[str], env: Mapping[str, str],
               cpu: str = "cortex-a72", qemu: str = QEMU, timeout: float = 1800.0,
               cwd: Path | None = None) -> tuple[Counts | None, float]:
@@ -261,7 +231,7 @@ def run_guest(prefix: Path, rootfs: Path, plugin: Path | None, argv: Sequence[st
     with tempfile.TemporaryDirectory(prefix="edgedrive-count-") as tmp:
         out = Path(tmp) / "counts.txt"
         plugin_args = ["-plugin", f"{plugin},out={out}"] if plugin is not None else []
-        cmd = fixed_layout([qemu_path, "-L", str(prefix), "-cpu", cpu, *plugin_args, "-0", argv[0], str(program), *argv[1:]])
+        cmd = [qemu_path, "-L", str(prefix), "-cpu", cpu, *plugin_args, "-0", argv[0], str(program), *argv[1:]]
         start = time.perf_counter()
         try:
             done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout,

@@ -342,8 +342,8 @@ def run_profile(counter: insn_count.Counter, plugin: Path, argv: Sequence[str], 
     program = insn_count.guest_file(counter.rootfs, argv[0])
     with tempfile.TemporaryDirectory(prefix="edgedrive-profile-") as tmp:
         out = Path(tmp) / "profile.txt"
-        cmd = insn_count.fixed_layout([qemu, "-L", str(counter.prefix), "-cpu", "cortex-a72", "-plugin",
-                                       f"{plugin},out={out},tag={tag}", "-0", argv[0], str(program), *argv[1:]])
+        cmd = [qemu, "-L", str(counter.prefix), "-cpu", "cortex-a72", "-plugin", f"{plugin},out={out},tag={tag}",
+               "-0", argv[0], str(program), *argv[1:]]
         try:
             done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout, cwd=tmp)
         except subprocess.TimeoutExpired:
