@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -48,6 +49,27 @@ def _restore_tracking_uri():
         os.environ.pop("MLFLOW_TRACKING_URI", None)
     else:
         os.environ["MLFLOW_TRACKING_URI"] = before
+
+
+REFUSED_COUNT = "the count is not reproducible here, refusing it"
+"""edge_count's refusal of a count whose guest processes disagree past edge_cost.max_spread: now and
+then one process of a small fp16 actor runs about 1 % more instructions (docs/deployment.md, "How
+exact"; cause not found). The stage is right to refuse; README says so and that a second run usually
+passes."""
+
+
+def repro_recounting_once(*args: str, cwd: Path, timeout: float = 2400):
+    """``dvc repro ARGS`` in ``cwd``; if it stopped because edge_count refused a count (REFUSED_COUNT),
+    once more, resuming there, with a pytest warning naming the refused counts. Any other failure, or a
+    second refusal, is returned as it is."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
+    if proc.returncode != 0 and REFUSED_COUNT in proc.stdout + proc.stderr:
+        refused = [line for line in (proc.stdout + proc.stderr).splitlines() if REFUSED_COUNT in line]
+        warnings.warn(f"edge_count refused a count, reproducing once more (known, docs/deployment.md "
+                      f"'How exact'): {refused[-1][-300:]}", stacklevel=2)
+        proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
+    return proc
 
 
 def make_smoke_repo(repo: Path) -> Path:
@@ -103,8 +125,7 @@ def smoke_built(tmp_path_factory) -> Path:
             # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem
             # (packages installed under qemu), beside the edge image's build in the other test process;
             # 15 min was exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
-            proc = _run([sys.executable, "-m", "dvc", "repro"], cwd=repo, timeout=2400,
-                        env={k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"})
+            proc = repro_recounting_once(cwd=repo, timeout=2400)
             if proc.returncode != 0:
                 failed.write_text("the smoke pipeline failed:\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
                 raise AssertionError(failed.read_text())
