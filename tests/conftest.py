@@ -63,6 +63,10 @@ def repro_recounting_once(*args: str, cwd: Path, timeout: float = 2400):
     once more, resuming there, with a pytest warning naming the refused counts. Any other failure, or a
     second refusal, is returned as it is."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    if (Path(cwd) / "src" / "edgedrive").is_dir():
+        # the stages run the repository's own code, the src/ its dvc.lock hashes, not the checkout's that
+        # runs the tests (the same files); the emulated Pi's counted guest then gets that path too
+        env["PYTHONPATH"] = str(Path(cwd) / "src")
     proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
     if proc.returncode != 0 and REFUSED_COUNT in proc.stdout + proc.stderr:
         refused = [line for line in (proc.stdout + proc.stderr).splitlines() if REFUSED_COUNT in line]

@@ -276,7 +276,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert not (clone / ".dvc/cache").exists() and not (clone / ".dvc/config.local").exists()
     out = tmp_path / "artifacts"
     summary = tmp_path / "summary.md"
-    env = {**os.environ, ci_gate.PASSWORD_ENV: PASSWORD}
+    env = {**os.environ, ci_gate.PASSWORD_ENV: PASSWORD, "PYTHONPATH": str(clone / "src")}  # the clone's own code
     env.pop("MLFLOW_TRACKING_URI", None)
     job = subprocess.run([sys.executable, "-m", "edgedrive", "ci-gate", "--out", str(out), "--summary", str(summary)],
                          cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
