@@ -32,10 +32,18 @@ def _run(args, cwd, timeout=900, env=None):
     return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def _dvc(*args, cwd):
-    """DVC in ``cwd`` with the stages logging to that repository's own store (the embedded default)."""
+def dvc_env(repo: Path) -> dict[str, str]:
+    """The environment of a DVC command in ``repo``: the stages log to that repository's own MLflow store
+    (the embedded default), and, when it has its own ``src/``, run that code, the files its dvc.lock
+    hashes, rather than the test checkout's copy (the emulated Pi's counted guest then gets that path too)."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd, env=env)
+    if (Path(repo) / "src" / "edgedrive").is_dir():
+        env["PYTHONPATH"] = str(Path(repo) / "src")
+    return env
+
+
+def _dvc(*args, cwd):
+    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd, env=dvc_env(cwd))
 
 
 @pytest.fixture(autouse=True)
@@ -62,11 +70,7 @@ def repro_recounting_once(*args: str, cwd: Path, timeout: float = 2400):
     """``dvc repro ARGS`` in ``cwd``; if it stopped because edge_count refused a count (REFUSED_COUNT),
     once more, resuming there, with a pytest warning naming the refused counts. Any other failure, or a
     second refusal, is returned as it is."""
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    if (Path(cwd) / "src" / "edgedrive").is_dir():
-        # the stages run the repository's own code, the src/ its dvc.lock hashes, not the checkout's that
-        # runs the tests (the same files); the emulated Pi's counted guest then gets that path too
-        env["PYTHONPATH"] = str(Path(cwd) / "src")
+    env = dvc_env(cwd)
     proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
     if proc.returncode != 0 and REFUSED_COUNT in proc.stdout + proc.stderr:
         refused = [line for line in (proc.stdout + proc.stderr).splitlines() if REFUSED_COUNT in line]

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import copy_smoke_repo, free_port
+from conftest import copy_smoke_repo, dvc_env, free_port
 from edgedrive.team import ci_gate, webdav_remote
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,6 +116,19 @@ def test_a_missing_remote_is_a_clear_error(tmp_path):
     record = ci_gate.run_job(repo, "nowhere", tmp_path / "out", environ={})
     assert record.exit_code == ci_gate.NO_VERDICT and "nowhere" in record.error
     assert json.loads((tmp_path / "out/ci_gate.json").read_text())["error"] == record.error
+
+
+def test_the_gate_files_are_where_the_validated_params_put_them(tmp_path):
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params["paths"].update(metrics="out/m", reports="out/r")
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    assert ci_gate.gate_paths(tmp_path) == (tmp_path / "out/m/gate.json", tmp_path / "out/r/gate.md")
+    with pytest.raises(ci_gate.JobError, match="params.yaml.*repository's root"):
+        ci_gate.gate_paths(tmp_path / "elsewhere")
+    params["paths"].pop("reports")
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    with pytest.raises(ci_gate.JobError, match="reports"):  # the stages' own validation, not a silent default
+        ci_gate.gate_paths(tmp_path)
 
 
 def test_the_server_needs_a_user_and_a_password(tmp_path):
@@ -276,8 +289,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert not (clone / ".dvc/cache").exists() and not (clone / ".dvc/config.local").exists()
     out = tmp_path / "artifacts"
     summary = tmp_path / "summary.md"
-    env = {**os.environ, ci_gate.PASSWORD_ENV: PASSWORD, "PYTHONPATH": str(clone / "src")}  # the clone's own code
-    env.pop("MLFLOW_TRACKING_URI", None)
+    env = {**dvc_env(clone), ci_gate.PASSWORD_ENV: PASSWORD}  # the clone's own code and MLflow store
     job = subprocess.run([sys.executable, "-m", "edgedrive", "ci-gate", "--out", str(out), "--summary", str(summary)],
                          cwd=clone, env=env, capture_output=True, text=True, timeout=1800)
     record = json.loads((out / "ci_gate.json").read_text())

@@ -31,7 +31,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import yaml
 
 URL_ENV = "EDGEDRIVE_DVC_REMOTE_URL"
 USER_ENV = "EDGEDRIVE_DVC_REMOTE_USER"
@@ -162,9 +161,9 @@ def remote_url(repo: Path, name: str) -> str:
     return Config(dvc_dir=str(repo / ".dvc"))["remote"][name]["url"]
 
 
-def probe_remote(repo: Path, name: str) -> None:
+def probe_remote(repo: Path, name: str, url: str) -> None:
     """List the remote's top folder, so refused credentials or an unreachable server are named as such
-    (DVC's pull reports a 401 on a read as files the remote lacks)."""
+    (DVC's pull reports a 401 on a read as files the remote lacks); ``url`` is only for the message."""
     from dvc.repo import Repo
 
     with Repo(str(repo)) as dvc_repo:
@@ -172,9 +171,9 @@ def probe_remote(repo: Path, name: str) -> None:
         try:
             remote.fs.ls(remote.path, detail=False)
         except FileNotFoundError:
-            raise JobError(f"the DVC remote {name} holds nothing at {remote_url(repo, name)}: push to it first") from None
+            raise JobError(f"the DVC remote {name} holds nothing at {url}: push to it first") from None
         except Exception as exc:  # the filesystems' own errors: HTTP, botocore, SSH
-            raise JobError(f"the DVC remote {name} ({remote_url(repo, name)}) refused the job or cannot be "
+            raise JobError(f"the DVC remote {name} ({url}) refused the job or cannot be "
                            f"reached: {type(exc).__name__}: {exc}") from None
 
 
@@ -183,13 +182,14 @@ class JobError(Exception):
 
 
 def gate_paths(repo: Path) -> tuple[Path, Path]:
-    """The gate's metrics and table, where params.yaml's ``paths`` put them."""
+    """The gate's metrics and table, where params.yaml's ``paths`` put them (validated as the stages read it)."""
+    from edgedrive.core.config import ConfigError, load
+
     try:
-        params = yaml.safe_load((repo / "params.yaml").read_text()) or {}
-    except OSError as exc:
-        raise JobError(f"no params.yaml in {repo}: run the job in the repository's root ({exc.strerror})") from None
-    paths = params.get("paths", {})
-    return repo / paths.get("metrics", "metrics") / "gate.json", repo / paths.get("reports", "reports") / "gate.md"
+        paths = load(repo / "params.yaml").paths
+    except ConfigError as exc:
+        raise JobError(f"{exc}: run the job in the repository's root") from None
+    return repo / paths.metrics / "gate.json", repo / paths.reports / "gate.md"
 
 
 def _read_json(path: Path) -> dict | None:
@@ -209,8 +209,9 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
     with open(out / "dvc.log", "w") as log:
         try:
             name = configure_remote(repo, remote, environ)
-            record.remote = f"{name} ({remote_url(repo, name)})"
-            probe_remote(repo, name)
+            url = remote_url(repo, name)
+            record.remote = f"{name} ({url})"
+            probe_remote(repo, name, url)
             gate_json, gate_md = gate_paths(repo)
             pull = _timed(record, "pull", ["pull", "-r", name, *(["--allow-missing"] if allow_missing else [])], repo, log)
             if pull.returncode != 0:
