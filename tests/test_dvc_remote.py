@@ -45,6 +45,13 @@ ERROR: failed to reproduce 'gate': failed to run: python pipeline/gate.py, exite
 """
 
 
+def test_the_files_moved_are_read_from_dvcs_summary_line():
+    assert ci_gate.files_transferred("52 files pushed\n") == 52
+    assert ci_gate.files_transferred("A       models/\n1 file fetched and 3 files added\n") == 1
+    assert ci_gate.files_transferred("Everything is up to date.\n") == 0
+    assert ci_gate.files_transferred("2 files added\n") == 0  # a checkout from the cache moves nothing
+
+
 def test_the_stages_run_and_the_failed_one_are_read_from_dvcs_output():
     assert ci_gate.stages_run(DVC_OUTPUT) == ["quantize", "gate"]
     assert ci_gate.failed_stage(DVC_OUTPUT) == "gate"
@@ -296,6 +303,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
     assert record["passed"] is True and record["stages_run"] == record["stages_restored"] == [] and record["error"] is None
     assert record["remote"] == f"shared ({url}smoke/)" and PASSWORD not in json.dumps(record)
+    assert record["files"]["pull"] > 0 and record["cache_mb"] > 0  # the clone's cache is what it pulled
     assert "Data and pipelines are up to date" in _dvc(["status"], clone).stdout
     assert (clone / "models/policy.pt").read_bytes() == (team / "models/policy.pt").read_bytes()
     table = (team / "reports/gate.md").read_text()
@@ -314,6 +322,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     record = json.loads((worse_out / "ci_gate.json").read_text())
     assert job.returncode == ci_gate.GATE_FAILED, job.stdout[-3000:] + job.stderr[-3000:]
     assert record["passed"] is False and record["failed_stage"] == "gate"
+    assert record["files"]["pull"] == 0  # pulled before: in the clone's cache
     assert record["stages_run"][0] == "quantize" and "gate" in record["stages_run"]
     assert not {"collect", "train_vae", "train_ppo", "export", "generate_dataset"} & set(record["stages_run"])
     gate = json.loads((worse_out / "gate.json").read_text())

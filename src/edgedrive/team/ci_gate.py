@@ -48,6 +48,8 @@ class JobRecord:
     failed_stage: str | None = None
     passed: bool | None = None  # None: no verdict was reached
     seconds: dict[str, float] = field(default_factory=dict)  # pull, repro, push: wall time, this runner
+    files: dict[str, int] = field(default_factory=dict)  # pull: files fetched, push: files pushed
+    cache_mb: float | None = None  # the checkout's DVC cache after the job: what a full pull moves
     error: str | None = None
 
     @property
@@ -73,6 +75,15 @@ def stages_restored(dvc_output: str) -> list[str]:
     """The out-of-date stages whose outputs ``dvc repro`` took from its run cache instead of running them
     (``Stage 'X' is cached - skipping run, checking out outputs``)."""
     return _RESTORED.findall(dvc_output)
+
+
+_TRANSFERRED = re.compile(r"^(\d+) files? (fetched|pushed)", re.MULTILINE)
+
+
+def files_transferred(dvc_output: str) -> int:
+    """How many files ``dvc pull`` fetched or ``dvc push`` pushed, from its summary line (``52 files
+    pushed``, ``1 file fetched and 2 files added``); 0 for ``Everything is up to date.``"""
+    return sum(int(n) for n, _ in _TRANSFERRED.findall(dvc_output))
 
 
 def failed_stage(dvc_output: str) -> str | None:
@@ -108,7 +119,8 @@ def summary_markdown(record: JobRecord, gate_table: str | None) -> str:
                      + ", ".join(f"`{s}`" for s in record.stages_restored) + ".")
     if record.failed_stage:
         lines.append(f"`dvc repro` stopped at `{record.failed_stage}`.")
-    times = ", ".join(f"{step} {seconds:.1f} s" for step, seconds in record.seconds.items())
+    times = ", ".join(f"{step} {seconds:.1f} s" + (f" ({record.files[step]} files)" if step in record.files else "")
+                      for step, seconds in record.seconds.items())
     lines += [f"Wall time on this runner: {times}. DVC remote: `{record.remote}`.", ""]
     return "\n".join(lines)
 
@@ -217,6 +229,7 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
             if pull.returncode != 0:
                 raise JobError(f"dvc pull from {name} failed (exit {pull.returncode}): the remote lacks the "
                                "trained outputs, or cannot be reached (see dvc.log)")
+            record.files["pull"] = files_transferred(pull.stdout)
             repro = _timed(record, "repro", ["repro", *repro_args], repo, log)
             record.stages_run = stages_run(repro.stdout)
             record.stages_restored = stages_restored(repro.stdout)
@@ -230,16 +243,24 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
                                f"(exit {repro.returncode}) before the gate decided (see dvc.log)")
             if push and repro.returncode == 0:
                 pushed = _timed(record, "push", ["push", "-r", name], repo, log)
+                record.files["push"] = files_transferred(pushed.stdout)
                 if pushed.returncode != 0:
                     record.passed = None  # the main branch's job has not done its job
                     raise JobError(f"dvc push to {name} failed (exit {pushed.returncode}; see dvc.log)")
         except JobError as exc:
             record.error = str(exc)
+    record.cache_mb = _tree_mb(repo / ".dvc" / "cache")
     for path in (gate_json, gate_md) if record.passed is not None else ():
         if path.exists():
             shutil.copy(path, out / path.name)
     (out / "ci_gate.json").write_text(json.dumps(asdict(record), indent=2) + "\n")
     return record
+
+
+def _tree_mb(folder: Path) -> float | None:
+    if not folder.is_dir():
+        return None
+    return round(sum(f.stat().st_size for f in folder.rglob("*") if f.is_file() and not f.is_symlink()) / 1e6, 1)
 
 
 def _timed(record: JobRecord, step: str, args: list[str], repo: Path, log) -> subprocess.CompletedProcess:
