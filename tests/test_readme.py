@@ -6,6 +6,11 @@ from conftest import ROOT
 from edgedrive.evaluate.results import main
 
 
+def test_the_readme_is_for_users_and_short():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 300, f"README.md has {len(lines)} lines: move detail to docs/"
+
+
 def test_readme_results_are_rendered_from_the_committed_files():
     assert main(["--root", str(ROOT), "--check"]) == 0
 
