@@ -39,15 +39,14 @@ RUN apt-get update \
     && useradd --create-home --uid 1000 edgedrive
 
 WORKDIR /opt/edgedrive
-# The pinned dependencies first, from pyproject.toml alone, so that a change to the sources rebuilds
-# only the small layer below (every dependency is pinned with == in pyproject.toml).
-COPY pyproject.toml ./
+# The pinned dependencies first, from pyproject.toml's [project] dependencies as
+# docker/pipeline-requirements.txt lists them (tests/test_containers.py checks they agree), so that a
+# change to the sources, or to an optional extra, rebuilds only the small layer below.
+COPY docker/pipeline-requirements.txt /tmp/requirements.txt
 # hadolint ignore=DL3013
-RUN python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" \
-        > /tmp/requirements.txt \
-    && pip install --no-compile ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -r /tmp/requirements.txt \
+RUN pip install --no-compile ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
-COPY README.md ./
+COPY pyproject.toml README.md ./
 COPY src ./src
 # hadolint ignore=DL3013
 RUN pip install --no-compile --no-deps . \

@@ -119,6 +119,17 @@ def test_content_hash_follows_the_bytes(tmp_path):
     assert containers.content_hash("other", f) != containers.content_hash("base", f)
 
 
+def test_the_pipeline_images_requirements_are_pyprojects_dependencies():
+    """The image's dependency layer is built from docker/pipeline-requirements.txt alone (so an optional
+    extra's pin does not rebuild it); it must list exactly pyproject.toml's [project] dependencies."""
+    import tomllib
+
+    listed = [line for line in (ROOT / "docker/pipeline-requirements.txt").read_text().splitlines()
+              if line and not line.startswith("#")]
+    assert listed == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert "COPY docker/pipeline-requirements.txt" in (ROOT / "docker/pipeline.Dockerfile").read_text()
+
+
 def test_compose_stack_wiring():
     stack = yaml.safe_load((ROOT / "docker/compose.yaml").read_text())
     services = stack["services"]
