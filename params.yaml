@@ -54,6 +54,8 @@ ppo:
   total_frames: 320000
   frames_per_batch: 2048
   num_workers: 2
+  collector: multiprocess
+  ray_address: ''
   ppo_epochs: 4
   minibatch_size: 256
   lr: 0.0001

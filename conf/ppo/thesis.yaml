@@ -4,6 +4,10 @@
 total_frames: 320000
 frames_per_batch: 2048
 num_workers: 2
+# multiprocess: worker processes on this machine; ray: TorchRL's RayCollector, num_workers remote
+# collectors on the Ray cluster at ray_address (empty: a local Ray instance started for the run).
+collector: multiprocess
+ray_address: ""
 ppo_epochs: 4
 minibatch_size: 256
 lr: 0.0001

@@ -221,6 +221,7 @@ class VaeConfig:
 
 
 SIGMA_DECAY_UNITS = ("episodes", "frames")
+COLLECTORS = ("multiprocess", "ray")
 """What the exploration schedule counts between its decay steps."""
 
 
@@ -233,7 +234,14 @@ class PpoConfig:
     frames_per_batch: int
     """Frames collected between updates (one iteration)."""
     num_workers: int
-    """Collector worker processes (MultiSyncCollector); 1 runs a single in-process Collector."""
+    """Collector worker processes (MultiSyncCollector; 1 runs a single in-process Collector), or with
+    ``collector: ray`` the number of remote collectors."""
+    collector: str
+    """``multiprocess``: worker processes on this machine; ``ray``: TorchRL's RayCollector on a Ray cluster
+    (the ``ray`` extra), the same batches for the same seed (edgedrive.train.ray_collection)."""
+    ray_address: str
+    """With ``collector: ray``, the cluster's address (``auto``, ``HOST:6379``, ``ray://HOST:10001``); empty
+    starts a local Ray instance for the run."""
     ppo_epochs: int
     """Passes of the loss over each batch."""
     minibatch_size: int
@@ -323,6 +331,9 @@ class PpoConfig:
             raise ConfigError(f"ppo.sigma_min ({self.sigma_min}) must be <= ppo.sigma_start ({self.sigma_start})")
         if self.sigma_decay < 0:
             raise ConfigError(f"ppo.sigma_decay must be >= 0, got {self.sigma_decay}")
+        _require_choice("ppo.collector", self.collector, COLLECTORS)
+        if self.ray_address and self.collector != "ray":
+            raise ConfigError(f"ppo.ray_address is set ({self.ray_address!r}) but ppo.collector is {self.collector!r}, not ray")
         if self.sigma_decay_unit not in SIGMA_DECAY_UNITS:
             raise ConfigError(
                 f"ppo.sigma_decay_unit must be one of {list(SIGMA_DECAY_UNITS)}, got {self.sigma_decay_unit!r}"

@@ -127,8 +127,15 @@ def make_collector(cfg: Config, policy, frames: int, seed: int):
     and, in each worker process, torch's and numpy's global generators, which draw the exploration
     noise there. Unseeded, a spawned worker's torch generator starts from a random seed (torch 2.13),
     so two runs of the same config sampled different actions from the first step on. With one worker
-    the policy samples in this process, from the generator ``train`` seeds."""
+    the policy samples in this process, from the generator ``train`` seeds. With ``ppo.collector: ray``,
+    TorchRL's RayCollector with the same seeding (:mod:`edgedrive.train.ray_collection`)."""
     p = cfg.ppo
+    if p.collector == "ray":
+        from edgedrive.train.ray_collection import make_ray_collector
+
+        collector = make_ray_collector(cfg, make_torchrl_env, policy, frames)
+        collector.set_seed(seed)
+        return collector
     factories = [functools.partial(make_torchrl_env, cfg.env, cfg.paths.vae, p) for _ in range(p.num_workers)]
     if p.num_workers == 1:
         collector = Collector(
