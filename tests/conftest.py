@@ -167,6 +167,31 @@ def copy_smoke_repo(built: Path, dest: Path, **copytree_args) -> Path:
     return dest
 
 
+def _committable(folder: str, names: list[str]) -> list[str]:
+    """copytree's ignore for a committed copy: no local MLflow store, no checkpoints or bytecode, and at
+    the top no seed study (seeds/, its own dvc.yaml, is test_seeds.py's, run or not yet)."""
+    skip = [n for n in names if n in ("mlflow.db", "mlruns", "mlartifacts", "checkpoints", "__pycache__")]
+    at_top = (Path(folder) / ".dvc").is_dir()
+    return skip + ([n for n in names if n == "seeds"] if at_top else [])
+
+
+def git(args, cwd) -> str:
+    proc = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def committed_smoke_copy(built: Path, dest: Path) -> Path:
+    """A copy of the reproduced smoke pipeline as a team would hold it: its main pipeline, outputs in DVC's
+    cache, everything else committed to git (one commit)."""
+    copy_smoke_repo(built, dest, ignore=_committable)
+    with open(dest / ".gitignore", "a") as fh:  # beside the entries DVC wrote for its outputs
+        fh.write("__pycache__/\n/mlflow.db\n/mlruns/\n/mlartifacts/\n/checkpoints/\n/gate-artifacts/\n")
+    git(["add", "-A"], dest)
+    git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "smoke"], dest)
+    return dest
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (scripts/dev test runs two processes, --dist loadgroup), every test that runs DVC
     or a stage inside the reproduced smoke pipeline (``smoke_repo``) runs in the same process, one after

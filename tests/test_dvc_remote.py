@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import copy_smoke_repo, dvc_env, free_port
+from conftest import committed_smoke_copy, dvc_env, free_port, git
 from edgedrive.team import ci_gate, webdav_remote
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -260,39 +260,22 @@ def test_the_team_remote_sends_its_requests_to_the_endpoint_the_environment_give
 # --- the smoke pipeline through the remote and the CI job ------------------------------------------------
 
 
-def _team_ignore(folder: str, names: list[str]) -> list[str]:
-    """copytree's ignore: no local MLflow store, no checkpoints or bytecode, and at the top no seed study."""
-    skip = [n for n in names if n in ("mlflow.db", "mlruns", "mlartifacts", "checkpoints", "__pycache__")]
-    at_top = (Path(folder) / ".dvc").is_dir()
-    return skip + ([n for n in names if n == "seeds"] if at_top else [])
-
-
-def _git(args, cwd):
-    proc = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
-
-
 @pytest.mark.slow
 def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_ci_job_gates_it(
         smoke_built, remote_server, tmp_path):
     url, root = remote_server
     (root / "smoke").mkdir()
-    team = tmp_path / "team"  # the team's repository: the reproduced smoke pipeline, committed and pushed
-    # the main pipeline only: the seed study (seeds/, its own dvc.yaml) is test_seeds.py's, run or not yet
-    copy_smoke_repo(smoke_built, team, ignore=_team_ignore)
-    with open(team / ".gitignore", "a") as fh:  # beside the entries DVC wrote for its outputs
-        fh.write("__pycache__/\n/mlflow.db\n/mlruns/\n/mlartifacts/\n/checkpoints/\n/gate-artifacts/\n")
+    # the team's repository: the reproduced smoke pipeline, committed and pushed
+    team = committed_smoke_copy(smoke_built, tmp_path / "team")
     _with_remote(team, url + "smoke/")
-    _git(["add", "-A"], team)
-    _git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "smoke"], team)
+    git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-am", "the remote"], team)
     started = time.monotonic()
     pushed = _dvc(["push"], team)
     push_s = time.monotonic() - started
     assert pushed.returncode == 0, pushed.stdout + pushed.stderr
 
     clone = tmp_path / "clone"  # a newcomer's, or CI's: git clone, nothing else
-    _git(["clone", "-q", str(team), str(clone)], tmp_path)
+    git(["clone", "-q", str(team), str(clone)], tmp_path)
     assert not (clone / ".dvc/cache").exists() and not (clone / ".dvc/config.local").exists()
     out = tmp_path / "artifacts"
     summary = tmp_path / "summary.md"
