@@ -29,8 +29,10 @@ def test_the_benchmark_trains_every_collector_and_logs_its_figures(tmp_path, mon
     import mlflow
 
     monkeypatch.chdir(tmp_path)  # the smoke config's MLflow store (sqlite:///mlflow.db) lands here
-    assert collectors.main(["--frames", "128", "--frames-per-batch", "64", "--overrides", "experiment=smoke"]) == 0
+    assert collectors.main(["--frames", "128", "--frames-per-batch", "64", "--out", "table.md",
+                            "--overrides", "experiment=smoke"]) == 0
     table = capsys.readouterr().out
+    assert (tmp_path / "table.md").read_text().strip("`\n") in table
     for name in ("multiprocess_2", "ray_1", "ray_2"):
         assert f"\n{name} " in table
     client = mlflow.MlflowClient("sqlite:///mlflow.db")

@@ -7,7 +7,7 @@ start-up (``fps_incl_startup``) but not the cluster's. Ratios are taken within t
 shared machine adds being the same for all (``--rounds R`` alternates the order and takes medians).
 
     python -m edgedrive.bench.collectors [--frames 4096] [--frames-per-batch 1024] [--rounds 1]
-        [--address ADDR] [--overrides KEY=VALUE ...]
+        [--address ADDR] [--out reports/bench_collectors.md] [--overrides KEY=VALUE ...]
 
 Logged to MLflow as run ``bench_collectors``; each training is a nested run.
 """
@@ -126,6 +126,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--address", default="", help="a Ray cluster to join (default: start a local instance)")
     parser.add_argument("--overrides", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", type=Path, default=None, metavar="PATH",
+                        help="also write the table as a Markdown file (the README quotes reports/bench_collectors.md)")
     args = parser.parse_args(argv)
     if min(args.frames, args.frames_per_batch, args.rounds) <= 0:
         print("[bench_collectors] error: --frames, --frames-per-batch and --rounds must be > 0", file=sys.stderr)
@@ -144,7 +146,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics = run(cfg, args.frames, args.frames_per_batch, args.rounds, args.address)
         mlflow.log_metrics(metrics)
     torch.set_num_threads(threads)
-    print(format_table(metrics))
+    table = format_table(metrics)
+    print(table)
+    if args.out is not None:
+        from edgedrive.core import atomic
+
+        atomic.write_text(args.out, "```\n" + table + "\n```\n")
+        print(f"\nwritten: {args.out}")
     return 0
 
 
