@@ -77,6 +77,12 @@ def repro_recounting_once(*args: str, cwd: Path, timeout: float = 2400):
         warnings.warn(f"edge_count refused a count, reproducing once more (known, docs/deployment.md "
                       f"'How exact'): {refused[-1][-300:]}", stacklevel=2)
         proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
+        if proc.returncode == 0:
+            # DVC took back the .gitignore entries it had written in the repro that failed, so the outputs
+            # of the stages before edge_count were no longer ignored by git (seen: a commit of the smoke
+            # repository took them into git); `dvc commit -f` writes them again, the outputs unchanged
+            committed = _run([sys.executable, "-m", "dvc", "commit", "-f", "-q"], cwd=cwd, timeout=600, env=env)
+            assert committed.returncode == 0, committed.stdout + committed.stderr
     return proc
 
 

@@ -23,6 +23,8 @@ pytestmark = pytest.mark.slow
 STAGES = {
     "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "edge_count", "pil", "pil_realtime", "gate", "report",
 }
+DAG_ORDER = ("collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "edge_count",
+             "pil", "pil_realtime", "gate", "report")
 SEED_STAGES = {"train_seed", "seeds_table"}  # seeds/dvc.yaml (test_seeds.py) may have run in the same repo
 
 
@@ -110,21 +112,29 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
 
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{smoke_repo / 'mlflow.db'}")
     exp = client.get_experiment_by_name("edgedrive")
-    every = client.search_runs([exp.experiment_id])
+    every = client.search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
     runs = [r for r in every if r.data.tags.get("edgedrive.kind") == "stage"]
-    by_stage = {r.data.tags["stage"]: r for r in runs if "seed_study" not in r.data.tags}
+    by_stage = {}  # each stage's latest finished run
+    for r in runs:
+        if "seed_study" not in r.data.tags and r.info.status == "FINISHED":
+            by_stage[r.data.tags["stage"]] = r
     assert STAGES <= set(by_stage) <= STAGES | SEED_STAGES
     for run in runs:
         assert run.data.tags["git_commit"]
         assert run.data.params["ppo.clip_epsilon"] == "0.2"
         assert run.data.params["experiment_name"] == "smoke"
-    # one dvc repro = one pipeline run: its stages are children of one parent run, named for it
-    keys = {by_stage[s].data.tags["edgedrive.pipeline_run"] for s in STAGES}
-    assert len(keys) == 1, keys
-    (key,) = keys
-    (parent,) = [r for r in every if r.data.tags.get("edgedrive.kind") == "pipeline" and r.data.tags["edgedrive.pipeline_run"] == key]
-    assert parent.info.run_name == f"pipeline · {key}"
-    for stage in STAGES:
+    # one dvc repro = one pipeline run: its stages are children of one parent run, named for it. The build
+    # is one repro, or two when edge_count refused a count and conftest.repro_recounting_once reproduced
+    # once more: the second pipeline run then starts at edge_count (the stages before it did not re-run)
+    dag = [s for s in DAG_ORDER if s in STAGES]
+    keys = list(dict.fromkeys(by_stage[s].data.tags["edgedrive.pipeline_run"] for s in dag))
+    assert len(keys) == 1 or (len(keys) == 2 and next(s for s in dag if by_stage[s].data.tags[
+        "edgedrive.pipeline_run"] == keys[1]) == "edge_count"), keys
+    for stage in dag:
+        key = by_stage[stage].data.tags["edgedrive.pipeline_run"]
+        (parent,) = [r for r in every if r.data.tags.get("edgedrive.kind") == "pipeline"
+                     and r.data.tags["edgedrive.pipeline_run"] == key]
+        assert parent.info.run_name == f"pipeline · {key}"
         assert by_stage[stage].info.run_name == f"{stage} · {key}"
         assert by_stage[stage].data.tags["mlflow.parentRunId"] == parent.info.run_id
     # the gate's registrations are nested under the gate run

@@ -41,6 +41,18 @@ def test_a_refused_count_is_reproduced_once_with_a_warning(tmp_path):
     assert proc.returncode == 0 and (repo / "out.txt").read_text() == "ok" and (repo / "tries").read_text() == "2"
 
 
+def test_after_the_retry_the_earlier_stages_outputs_are_still_ignored_by_git(tmp_path):
+    """DVC takes back the .gitignore entries of a repro that fails; the retry starts at edge_count, so the
+    earlier stage's output would be left for git to commit."""
+    repo = _repo(tmp_path, 1, REFUSED_COUNT)
+    (repo / "dvc.yaml").write_text((repo / "dvc.yaml").read_text().replace(
+        "stages:\n", "stages:\n  early:\n    cmd: echo early > early.txt\n    outs: [early.txt]\n"))
+    with pytest.warns(UserWarning):
+        assert repro_recounting_once(cwd=repo, timeout=300).returncode == 0
+    for out in ("early.txt", "out.txt"):
+        assert subprocess.run(["git", "check-ignore", "-q", out], cwd=repo).returncode == 0, out
+
+
 def test_a_second_refusal_and_other_failures_are_not_retried(tmp_path):
     repo = _repo(tmp_path / "twice", 2, REFUSED_COUNT)
     with pytest.warns(UserWarning):
