@@ -15,7 +15,6 @@ Logged to MLflow as run ``bench_collectors``; each training is a nested run.
 from __future__ import annotations
 
 import argparse
-import copy
 import logging
 import math
 import os
@@ -49,8 +48,7 @@ def variant_config(cfg: Config, workdir: Path, vae_path: str, collector: str, wo
                    frames_per_batch: int) -> Config:
     """:func:`edgedrive.bench.training.ppo_config` with the collector set; a joined Ray instance is the
     benchmark's, so the config names no address."""
-    out = copy.deepcopy(ppo_config(cfg, workdir / variant_name(collector, workers), vae_path, workers, frames,
-                                   frames_per_batch))
+    out = ppo_config(cfg, workdir / variant_name(collector, workers), vae_path, workers, frames, frames_per_batch)
     out.ppo.collector, out.ppo.ray_address = collector, ""
     return validate(out)
 

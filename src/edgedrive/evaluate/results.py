@@ -318,12 +318,13 @@ def render(root: Path) -> str:
     return "\n\n".join([BEGIN, head, quote, outputs(root), seeds(root), END])
 
 
-def readme_block(readme: str) -> str:
-    """The README's results block, markers included; ValueError when the markers are missing."""
-    start, end = readme.find(BEGIN), readme.find(END)
-    if start < 0 or end < start:
-        raise ValueError("README.md has no results markers")
-    return readme[start : end + len(END)]
+def readme_block(readme: str, begin: str = BEGIN, end: str = END, what: str = "results") -> str:
+    """The README's block between ``begin`` and ``end`` (the results block by default), markers
+    included; ValueError naming ``what`` when the markers are missing."""
+    start, stop = readme.find(begin), readme.find(end)
+    if start < 0 or stop < start:
+        raise ValueError(f"README.md has no {what} markers")
+    return readme[start : stop + len(end)]
 
 
 def write_report(root: Path) -> Path:

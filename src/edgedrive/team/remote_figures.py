@@ -17,6 +17,8 @@ import json
 import sys
 from pathlib import Path
 
+from edgedrive.evaluate import results
+
 BEGIN = "<!-- team: rendered by `python -m edgedrive.team.remote_figures --write` from reports/team/; do not edit -->"
 END = "<!-- /team -->"
 RECORDS = {
@@ -69,10 +71,7 @@ def render(root: Path) -> str:
 
 
 def readme_block(readme: str) -> str:
-    start, end = readme.find(BEGIN), readme.find(END)
-    if start < 0 or end < start:
-        raise ValueError("README.md has no team-figures markers")
-    return readme[start : end + len(END)]
+    return results.readme_block(readme, BEGIN, END, "team-figures")
 
 
 def main(argv: list[str] | None = None) -> int:
