@@ -80,3 +80,16 @@ def test_the_readme_quotes_the_reports_summary_and_check_catches_either_edited(t
     assert main(["--root", str(root), "--write"]) == 0 and main(["--root", str(root), "--check"]) == 0
     (root / REPORT).unlink()
     assert main(["--root", str(root), "--check"]) == 1  # a missing report is stale, not a pass
+
+
+BENCH_BEGIN = "<!-- bench_collectors: quoted from reports/bench_collectors.md, which `python -m edgedrive.bench.collectors --rounds 3 --out reports/bench_collectors.md` wrote; do not edit -->"
+BENCH_END = "<!-- /bench_collectors -->"
+
+
+def test_the_readme_quotes_the_committed_collector_benchmark():
+    from edgedrive.evaluate.results import readme_block
+
+    block = readme_block((ROOT / "README.md").read_text(), BENCH_BEGIN, BENCH_END, "bench_collectors")
+    quoted = block[len(BENCH_BEGIN):-len(BENCH_END)].strip("\n")
+    assert quoted == (ROOT / "reports" / "bench_collectors.md").read_text().strip("\n")
+    assert "multiprocess_2" in quoted and "ray_2" in quoted and "ratio_" in quoted
