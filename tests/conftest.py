@@ -9,7 +9,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import pytest
@@ -59,31 +58,11 @@ def _restore_tracking_uri():
         os.environ["MLFLOW_TRACKING_URI"] = before
 
 
-REFUSED_COUNT = "the count is not reproducible here, refusing it"
-"""edge_count's refusal of a count whose guest processes disagree past edge_cost.max_spread: now and
-then one process of a small fp16 actor runs about 1 % more instructions (docs/deployment.md, "How
-exact"; cause not found). The stage is right to refuse; README says so and that a second run usually
-passes."""
-
-
-def repro_recounting_once(*args: str, cwd: Path, timeout: float = 2400):
-    """``dvc repro ARGS`` in ``cwd``; if it stopped because edge_count refused a count (REFUSED_COUNT),
-    once more, resuming there, with a pytest warning naming the refused counts. Any other failure, or a
-    second refusal, is returned as it is."""
-    env = dvc_env(cwd)
-    proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
-    if proc.returncode != 0 and REFUSED_COUNT in proc.stdout + proc.stderr:
-        refused = [line for line in (proc.stdout + proc.stderr).splitlines() if REFUSED_COUNT in line]
-        warnings.warn(f"edge_count refused a count, reproducing once more (known, docs/deployment.md "
-                      f"'How exact'): {refused[-1][-300:]}", stacklevel=2)
-        proc = _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=env)
-        if proc.returncode == 0:
-            # DVC took back the .gitignore entries it had written in the repro that failed, so the outputs
-            # of the stages before edge_count were no longer ignored by git (seen: a commit of the smoke
-            # repository took them into git); `dvc commit -f` writes them again, the outputs unchanged
-            committed = _run([sys.executable, "-m", "dvc", "commit", "-f", "-q"], cwd=cwd, timeout=600, env=env)
-            assert committed.returncode == 0, committed.stdout + committed.stderr
-    return proc
+def dvc_repro(*args: str, cwd: Path, timeout: float = 2400):
+    """``dvc repro ARGS`` in ``cwd``, in its own environment (:func:`dvc_env`). Not retried: a count
+    that edge_count refuses is a failure (the cause of the refusals of 2026-12-16/17, onnxruntime's
+    telemetry, is off in the guest: docs/reproducibility.md, "Telemetry")."""
+    return _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=dvc_env(cwd))
 
 
 def make_smoke_repo(repo: Path) -> Path:
@@ -139,7 +118,7 @@ def smoke_built(tmp_path_factory) -> Path:
             # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem
             # (packages installed under qemu), beside the edge image's build in the other test process;
             # 15 min was exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
-            proc = repro_recounting_once(cwd=repo, timeout=2400)
+            proc = dvc_repro(cwd=repo, timeout=2400)
             if proc.returncode != 0:
                 failed.write_text("the smoke pipeline failed:\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
                 raise AssertionError(failed.read_text())

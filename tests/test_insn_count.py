@@ -158,6 +158,25 @@ def test_counts_the_edge_models_per_frame(counter, tmp_path):
         assert summary[name]["spread"] <= 0.005  # across processes: issue 16's bound
 
 
+def test_onnxruntime_telemetry_is_off_in_the_counted_guest(counter, tmp_path):
+    """guest_env turns onnxruntime's telemetry off (rootfs.NO_TELEMETRY), and the guest's onnxruntime
+    honours it: with it on, every actor call carries the telemetry's bookkeeping (several hundred guest
+    instructions per call; about 480 on the smoke fp16 actor), the work that made counts follow the
+    host's timing."""
+    prefix, rootfs, plugin = counter
+    assert GUEST_ENV["ORT_DISABLE_TELEMETRY"] == "1"
+    rng = np.random.default_rng(0)
+    encoder = save(encoder_graph(rng), tmp_path / "encoder.onnx")["path"]
+    actor = save(actor_graph(rng), tmp_path / "actor.onnx")["path"]
+    np.savez(tmp_path / "in.npz", pixels=rng.integers(0, 256, (3, 80, 160, 3), dtype=np.uint8),
+             nav=rng.normal(size=(3, 5)).astype(np.float32))
+    guest = [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"), "6"]
+    telemetry_on = {k: v for k, v in GUEST_ENV.items() if k != "ORT_DISABLE_TELEMETRY"}
+    off = insn_count.count(prefix, rootfs, plugin, guest, GUEST_ENV).regions[1]
+    on = insn_count.count(prefix, rootfs, plugin, guest, telemetry_on).regions[1]
+    assert float(np.median(on)) - float(np.median(off)) > 100
+
+
 def test_a_missing_plugin_fails_closed(counter, tmp_path):
     prefix, rootfs, _ = counter
     with pytest.raises(CountError, match="exited with"):

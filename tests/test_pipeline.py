@@ -123,13 +123,10 @@ def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
         assert run.data.tags["git_commit"]
         assert run.data.params["ppo.clip_epsilon"] == "0.2"
         assert run.data.params["experiment_name"] == "smoke"
-    # one dvc repro = one pipeline run: its stages are children of one parent run, named for it. The build
-    # is one repro, or two when edge_count refused a count and conftest.repro_recounting_once reproduced
-    # once more: the second pipeline run then starts at edge_count (the stages before it did not re-run)
+    # one dvc repro = one pipeline run: its stages are children of one parent run, named for it
     dag = [s for s in DAG_ORDER if s in STAGES]
     keys = list(dict.fromkeys(by_stage[s].data.tags["edgedrive.pipeline_run"] for s in dag))
-    assert len(keys) == 1 or (len(keys) == 2 and next(s for s in dag if by_stage[s].data.tags[
-        "edgedrive.pipeline_run"] == keys[1]) == "edge_count"), keys
+    assert len(keys) == 1, keys
     for stage in dag:
         key = by_stage[stage].data.tags["edgedrive.pipeline_run"]
         (parent,) = [r for r in every if r.data.tags.get("edgedrive.kind") == "pipeline"

@@ -7,11 +7,12 @@ A count does not move with the host's load: the gates read it (with the champion
 cannot be made (no dynamic qemu, no plugin, a guest that fails) or whose processes disagree by more
 than ``edge_cost.max_spread`` fails the stage: nothing falls back to wall time.
 
-Why medians over 20 frames: an occasional actor call executes a few thousand instructions more than
+Why medians over 20 frames: an occasional actor call executed a few thousand instructions more than
 its neighbours (seen on a tiny test actor of about 86 k instructions per call: 1 or 2 of 20 calls
 7-12 k higher, not the same calls in every process; the encoder's calls agree to about 50
 instructions in 7.8 M). Over 3 frames that moved one process's median by 3.6 %; over 20 the
-per-process medians agreed within 0.06 %."""
+per-process medians agreed within 0.06 %. Those calls were onnxruntime's telemetry, off in the guest
+since (docs/reproducibility.md, "Telemetry"); the median still keeps one odd call out of the figure."""
 
 from __future__ import annotations
 

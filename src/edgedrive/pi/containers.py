@@ -47,6 +47,7 @@ from edgedrive.core.config import EdgeConfig
 from edgedrive.core.source import REPO_DIR
 from edgedrive.pi.rootfs import (
     GUEST_EDGE,
+    NO_TELEMETRY,
     PI4_CPUINFO,
     Bind,
     EmulatorError,
@@ -369,7 +370,8 @@ def pi_cpuinfo(cache_dir: Path | None = None) -> Path:
 def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequence[Bind],
                 env: Mapping[str, str] | None = None, program: str = "python") -> list[str]:
     """The host command line that runs ``program argv...`` in the arm64 edge container: host network
-    (the server prints the port it bound), the binds, QEMU_CPU and the Pi's cpuinfo; removed on exit."""
+    (the server prints the port it bound), the binds, QEMU_CPU, onnxruntime's telemetry off and the
+    Pi's cpuinfo; removed on exit."""
     engine = cfg.container_engine
     cmd = [*engine_prefix(engine), "run", "--rm", "-i", "--network", "host", "--platform", PLATFORMS["arm64"]]
     if engine == "podman":
@@ -378,7 +380,7 @@ def run_command(cfg: EdgeConfig, image: str, argv: Sequence[str], binds: Sequenc
         # docker has no U: run as the host user who owns the writable or secret bind (the image's user
         # is 10001, and a key file is readable by its owner only)
         cmd += ["--user", f"{os.getuid()}:{os.getgid()}"]
-    for key, value in {"QEMU_CPU": cfg.qemu_cpu, **(env or {})}.items():
+    for key, value in {"QEMU_CPU": cfg.qemu_cpu, **NO_TELEMETRY, **(env or {})}.items():
         cmd += ["--env", f"{key}={value}"]
     cmd += ["--volume", f"{pi_cpuinfo()}:/proc/cpuinfo:ro"]
     for bind in binds:

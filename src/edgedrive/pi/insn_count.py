@@ -15,8 +15,9 @@ CPU detection crashes on the host's x86 one). Guest paths that do not exist unde
 through to the host's, so the guest reads the checkout's sources and the bundles where they are.
 
 What moves a count: the process's environment and argv (the guest's stack layout and the libc's
-start-up), and threads (qemu 7.2's inline counter is shared by all vCPUs). :func:`count` runs the
-guest with a fixed, minimal environment; count with one onnxruntime thread.
+start-up), threads (qemu 7.2's inline counter is shared by all vCPUs) and work on a wall-clock
+schedule (onnxruntime's telemetry). :func:`count` runs the guest with a fixed, minimal environment,
+telemetry off; count with one onnxruntime thread.
 
 The guest imports this module for :func:`mark`, so it imports only the standard library at the top;
 what the host side needs beyond that is imported where it is used.
@@ -264,14 +265,18 @@ REGIONS = {"encoder": 0, "actor": 1}  # insn_guest.py's tags
 
 def guest_env(src: Path) -> dict[str, str]:
     """The fixed environment a counted guest runs in: the checkout's ``src`` on PYTHONPATH and nothing
-    of the host's (its size and content move the guest's stack, and with it the count), and one guest
+    of the host's (its size and content move the guest's stack, and with it the count); one guest
     thread: numpy's OpenBLAS otherwise starts a worker that polls while idle, and the plugin's counter
-    (shared by all guest threads) counted its polling, more of it when the host was loaded (a process
-    now and then came out 1.4 % heavier than its siblings)."""
-    from edgedrive.pi.rootfs import GUEST_VENV
+    (shared by all guest threads) counted its polling, more of it when the host was loaded; and
+    onnxruntime's telemetry off (:data:`edgedrive.pi.rootfs.NO_TELEMETRY`): its events, batched on a
+    wall-clock schedule inside ``run``, made one call in a few thousand instructions heavier and now and
+    then a whole process about 1 % heavier, more often on a loaded host (docs/reproducibility.md,
+    "Telemetry")."""
+    from edgedrive.pi.rootfs import GUEST_VENV, NO_TELEMETRY
 
     return {"PATH": f"{GUEST_VENV}/bin:/usr/bin:/bin", "HOME": "/root", "LANG": "C.UTF-8", "PYTHONHASHSEED": "0",
-            "PYTHONDONTWRITEBYTECODE": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(Path(src).resolve())}
+            "PYTHONDONTWRITEBYTECODE": "1", "OPENBLAS_NUM_THREADS": "1", **NO_TELEMETRY,
+            "PYTHONPATH": str(Path(src).resolve())}
 
 
 def summarize(runs: Sequence[Counts]) -> dict[str, dict[str, float]]:

@@ -63,6 +63,13 @@ GUEST_CPUINFO = f"{GUEST_ETC}/cpuinfo"
 GUEST_REQUIREMENTS = f"{GUEST_ETC}/edge-requirements.txt"
 GUEST_FREEZE = f"{GUEST_ETC}/edge-freeze.txt"
 GUEST_PATH = f"{GUEST_VENV}/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
+NO_TELEMETRY = {"ORT_DISABLE_TELEMETRY": "1"}
+"""Every edge node and counted guest runs with onnxruntime's telemetry off. onnxruntime 1.32 on Linux
+records 1DS telemetry events by default (a device id in ~/.cache/Microsoft/DeveloperTools, a
+background uploader): about 480 guest instructions of bookkeeping in every ``run`` and, now and then
+on a wall-clock schedule, several thousand more. That work moved the emulated latencies and made the
+instruction count depend on the host's timing (docs/reproducibility.md, "Telemetry"); an edge device
+has no business phoning home either."""
 
 RECIPE = f"""edgedrive emulated Pi root filesystem, recipe {RECIPE_VERSION}
 debootstrap --arch={ARCH} --foreign --variant={VARIANT} --include={",".join(PACKAGES)} <suite> <dir> <mirror>
@@ -370,10 +377,10 @@ def proot_command(rootfs: Path, program: str, argv: Sequence[str], binds: Sequen
 
 
 def guest_env(cfg: EdgeConfig, extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The whole environment of a guest process: PATH (the venv first), HOME, LANG, QEMU_CPU and
-    PYTHONPATH, then ``extra``."""
+    """The whole environment of a guest process: PATH (the venv first), HOME, LANG, QEMU_CPU,
+    PYTHONPATH and onnxruntime's telemetry off (:data:`NO_TELEMETRY`), then ``extra``."""
     return {"PATH": GUEST_PATH, "HOME": "/root", "LANG": "C.UTF-8", "QEMU_CPU": cfg.qemu_cpu,
-            "PYTHONPATH": GUEST_SRC, **(extra or {})}
+            "PYTHONPATH": GUEST_SRC, **NO_TELEMETRY, **(extra or {})}
 
 
 def run_step(what: str, cmd: list[str], **kwargs: Any) -> subprocess.CompletedProcess:

@@ -35,6 +35,7 @@ from edgedrive.pi.rootfs import (
     BINFMT_DIR,
     GUEST_EDGE,
     GUEST_PYTHON,
+    NO_TELEMETRY,
     Bind,
     EmulatorError,
     RootfsCache,
@@ -107,7 +108,7 @@ class HostRuntime(Runtime):
 
     def command(self, argv: Sequence[str], binds: Binds = None, env: Mapping[str, str] | None = None,
                 program: str | None = None) -> list[str]:
-        extra = {"PYTHONPATH": str(self.repo_src), **(env or {})}
+        extra = {"PYTHONPATH": str(self.repo_src), **NO_TELEMETRY, **(env or {})}
         return ["env", *env_args(extra), program or sys.executable, *argv]
 
     def guest_path(self, host_path: Path | str, binds: Binds = None) -> str:
