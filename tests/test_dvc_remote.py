@@ -268,6 +268,10 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     # the team's repository: the reproduced smoke pipeline, committed and pushed
     team = committed_smoke_copy(smoke_built, tmp_path / "team")
     _with_remote(team, url + "smoke/")
+    # as on main: the seed study's committed lock names outputs that no remote holds (the study is not
+    # re-run for every candidate); the job pulls and reproduces the main pipeline only
+    (team / "seeds" / "dvc.lock").write_text((ROOT / "seeds" / "dvc.lock").read_text())
+    git(["add", "seeds/dvc.lock"], team)
     git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-am", "the remote"], team)
     started = time.monotonic()
     pushed = _dvc(["push"], team)
@@ -287,7 +291,7 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert record["passed"] is True and record["stages_run"] == record["stages_restored"] == [] and record["error"] is None
     assert record["remote"] == f"shared ({url}smoke/)" and PASSWORD not in json.dumps(record)
     assert record["files"]["pull"] > 0 and record["cache_mb"] > 0  # the clone's cache is what it pulled
-    assert "Data and pipelines are up to date" in _dvc(["status"], clone).stdout
+    assert "Data and pipelines are up to date" in _dvc(["status", "dvc.yaml"], clone).stdout
     assert (clone / "models/policy.pt").read_bytes() == (team / "models/policy.pt").read_bytes()
     table = (team / "reports/gate.md").read_text()
     assert table.strip() in summary.read_text() and "## edgedrive gate: PASS" in summary.read_text()

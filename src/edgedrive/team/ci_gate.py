@@ -1,6 +1,7 @@
 """The CI job that gates the real candidate (``scripts/dev ci-gate``; the ``gate`` workflow runs it).
 
-1. the trained outputs are pulled from the DVC remote (``dvc pull``), so nothing retrains that the
+1. the main pipeline's (``dvc.yaml``'s) outputs are pulled from the DVC remote (``dvc pull dvc.yaml``:
+   the seed study's are not the candidate's), so nothing retrains that the
    change did not touch;
 2. ``dvc repro`` re-runs what the change touched: a quantization change re-runs quantize -> gate, not
    training; an unchanged checkout re-runs nothing and its committed verdict stands;
@@ -36,6 +37,10 @@ URL_ENV = "EDGEDRIVE_DVC_REMOTE_URL"
 USER_ENV = "EDGEDRIVE_DVC_REMOTE_USER"
 PASSWORD_ENV = "EDGEDRIVE_DVC_REMOTE_PASSWORD"
 PASS, GATE_FAILED, NO_VERDICT = 0, 1, 2
+PIPELINE = "dvc.yaml"
+"""What the job pulls, reproduces and pushes: the main pipeline's stages. The seed study
+(``seeds/dvc.yaml``) is a separate pipeline that is not re-run for every candidate, so its committed
+lock may name outputs no remote holds; a pull of everything failed on them."""
 
 
 @dataclass
@@ -225,12 +230,14 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
             record.remote = f"{name} ({url})"
             probe_remote(repo, name, url)
             gate_json, gate_md = gate_paths(repo)
-            pull = _timed(record, "pull", ["pull", "-r", name, *(["--allow-missing"] if allow_missing else [])], repo, log)
+            pull = _timed(record, "pull", ["pull", "-r", name, *(["--allow-missing"] if allow_missing else []), PIPELINE],
+                          repo, log)
             if pull.returncode != 0:
                 raise JobError(f"dvc pull from {name} failed (exit {pull.returncode}): the remote lacks the "
                                "trained outputs, or cannot be reached (see dvc.log)")
             record.files["pull"] = files_transferred(pull.stdout)
-            repro = _timed(record, "repro", ["repro", *repro_args], repo, log)
+            targets = [] if any(not a.startswith("-") for a in repro_args) else [PIPELINE]  # the caller's, if any
+            repro = _timed(record, "repro", ["repro", *repro_args, *targets], repo, log)
             record.stages_run = stages_run(repro.stdout)
             record.stages_restored = stages_restored(repro.stdout)
             record.failed_stage = failed_stage(repro.stdout) if repro.returncode else None
@@ -242,7 +249,7 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
                 raise JobError(f"dvc repro stopped at {record.failed_stage or 'an unknown stage'} "
                                f"(exit {repro.returncode}) before the gate decided (see dvc.log)")
             if push and repro.returncode == 0:
-                pushed = _timed(record, "push", ["push", "-r", name], repo, log)
+                pushed = _timed(record, "push", ["push", "-r", name, PIPELINE], repo, log)
                 record.files["push"] = files_transferred(pushed.stdout)
                 if pushed.returncode != 0:
                     record.passed = None  # the main branch's job has not done its job
