@@ -93,3 +93,11 @@ def test_the_readme_quotes_the_committed_collector_benchmark():
     quoted = block[len(BENCH_BEGIN):-len(BENCH_END)].strip("\n")
     assert quoted == (ROOT / "reports" / "bench_collectors.md").read_text().strip("\n")
     assert "multiprocess_2" in quoted and "ray_2" in quoted and "ratio_" in quoted
+
+
+def test_the_readme_quotes_the_committed_team_records():
+    """The README's figures of the remote and the gate job are what reports/team/'s records render
+    (edgedrive.team.remote_figures: the job's own ci_gate.json of each run)."""
+    from edgedrive.team import remote_figures
+
+    assert remote_figures.main(["--root", str(ROOT), "--check"]) == 0
