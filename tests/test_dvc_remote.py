@@ -270,11 +270,13 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     _with_remote(team, url + "smoke/")
     # as on main: the seed study's committed lock names outputs that no remote holds (the study is not
     # re-run for every candidate); the job pulls and reproduces the main pipeline only
-    (team / "seeds" / "dvc.lock").write_text((ROOT / "seeds" / "dvc.lock").read_text())
-    git(["add", "seeds/dvc.lock"], team)
+    (team / "seeds").mkdir()
+    for name in ("dvc.yaml", "dvc.lock"):
+        shutil.copy(ROOT / "seeds" / name, team / "seeds" / name)
+    git(["add", "seeds"], team)
     git(["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-am", "the remote"], team)
     started = time.monotonic()
-    pushed = _dvc(["push"], team)
+    pushed = _dvc(["push", "dvc.yaml"], team)
     push_s = time.monotonic() - started
     assert pushed.returncode == 0, pushed.stdout + pushed.stderr
 

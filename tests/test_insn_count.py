@@ -135,14 +135,20 @@ def test_counts_a_guest_region_exactly_and_in_proportion(counter):
     assert small[0].total > a  # the interpreter's start-up is outside the region
 
 
-def test_counts_the_edge_models_per_frame(counter, tmp_path):
-    prefix, rootfs, plugin = counter
+def _tiny_models_guest(tmp_path: Path, frames: int) -> list[str]:
+    """insn_guest.py's command on the tiny test encoder and actor, with three random frames as inputs."""
     rng = np.random.default_rng(0)
     encoder = save(encoder_graph(rng), tmp_path / "encoder.onnx")["path"]
     actor = save(actor_graph(rng), tmp_path / "actor.onnx")["path"]
     np.savez(tmp_path / "in.npz", pixels=rng.integers(0, 256, (3, 80, 160, 3), dtype=np.uint8),
              nav=rng.normal(size=(3, 5)).astype(np.float32))
-    guest = [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"), "4"]
+    return [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"),
+            str(frames)]
+
+
+def test_counts_the_edge_models_per_frame(counter, tmp_path):
+    prefix, rootfs, plugin = counter
+    guest = _tiny_models_guest(tmp_path, 4)
     runs = [insn_count.count(prefix, rootfs, plugin, guest, GUEST_ENV) for _ in range(2)]
     for run in runs:
         assert len(run.regions[0]) == 4 and len(run.regions[1]) == 4
@@ -165,12 +171,7 @@ def test_onnxruntime_telemetry_is_off_in_the_counted_guest(counter, tmp_path):
     host's timing."""
     prefix, rootfs, plugin = counter
     assert GUEST_ENV["ORT_DISABLE_TELEMETRY"] == "1"
-    rng = np.random.default_rng(0)
-    encoder = save(encoder_graph(rng), tmp_path / "encoder.onnx")["path"]
-    actor = save(actor_graph(rng), tmp_path / "actor.onnx")["path"]
-    np.savez(tmp_path / "in.npz", pixels=rng.integers(0, 256, (3, 80, 160, 3), dtype=np.uint8),
-             nav=rng.normal(size=(3, 5)).astype(np.float32))
-    guest = [GUEST_PYTHON, str(SRC / "edgedrive" / "pi" / "insn_guest.py"), encoder, actor, str(tmp_path / "in.npz"), "6"]
+    guest = _tiny_models_guest(tmp_path, 6)
     telemetry_on = {k: v for k, v in GUEST_ENV.items() if k != "ORT_DISABLE_TELEMETRY"}
     off = insn_count.count(prefix, rootfs, plugin, guest, GUEST_ENV).regions[1]
     on = insn_count.count(prefix, rootfs, plugin, guest, telemetry_on).regions[1]
