@@ -41,8 +41,11 @@ def dvc_env(repo: Path) -> dict[str, str]:
     return env
 
 
-def _dvc(*args, cwd):
-    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd, env=dvc_env(cwd))
+def _dvc(*args, cwd, timeout=900):
+    """``dvc ARGS`` in ``cwd``, in that repository's own environment (:func:`dvc_env`). A ``repro`` is not
+    retried: a count that edge_count refuses is a failure (the cause of the refusals of 2026-12-16/17,
+    onnxruntime's telemetry, is off in the guest: docs/reproducibility.md, "Telemetry")."""
+    return _run([sys.executable, "-m", "dvc", *args], cwd=cwd, timeout=timeout, env=dvc_env(cwd))
 
 
 @pytest.fixture(autouse=True)
@@ -56,13 +59,6 @@ def _restore_tracking_uri():
         os.environ.pop("MLFLOW_TRACKING_URI", None)
     else:
         os.environ["MLFLOW_TRACKING_URI"] = before
-
-
-def dvc_repro(*args: str, cwd: Path, timeout: float = 2400):
-    """``dvc repro ARGS`` in ``cwd``, in its own environment (:func:`dvc_env`). Not retried: a count
-    that edge_count refuses is a failure (the cause of the refusals of 2026-12-16/17, onnxruntime's
-    telemetry, is off in the guest: docs/reproducibility.md, "Telemetry")."""
-    return _run([sys.executable, "-m", "dvc", "repro", *args], cwd=cwd, timeout=timeout, env=dvc_env(cwd))
 
 
 def make_smoke_repo(repo: Path) -> Path:
@@ -118,7 +114,7 @@ def smoke_built(tmp_path_factory) -> Path:
             # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem
             # (packages installed under qemu), beside the edge image's build in the other test process;
             # 15 min was exceeded that way on a fresh machine (CI of 2f9c87d, 2026-12-17)
-            proc = dvc_repro(cwd=repo, timeout=2400)
+            proc = _dvc("repro", cwd=repo, timeout=2400)
             if proc.returncode != 0:
                 failed.write_text("the smoke pipeline failed:\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
                 raise AssertionError(failed.read_text())

@@ -13,7 +13,7 @@ import pytest
 from edgedrive.pi import insn_count
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.pi.rootfs import GUEST_PYTHON
+from edgedrive.pi.rootfs import GUEST_PYTHON, NO_TELEMETRY
 from edgedrive.pi.insn_count import CountError, Counts, marker, parse_counts
 from edgedrive.bench.trivial_models import actor_graph, encoder_graph, save
 
@@ -170,9 +170,9 @@ def test_onnxruntime_telemetry_is_off_in_the_counted_guest(counter, tmp_path):
     instructions per call; about 480 on the smoke fp16 actor), the work that made counts follow the
     host's timing."""
     prefix, rootfs, plugin = counter
-    assert GUEST_ENV["ORT_DISABLE_TELEMETRY"] == "1"
+    assert NO_TELEMETRY == {"ORT_DISABLE_TELEMETRY": "1"} and NO_TELEMETRY.items() <= GUEST_ENV.items()
     guest = _tiny_models_guest(tmp_path, 6)
-    telemetry_on = {k: v for k, v in GUEST_ENV.items() if k != "ORT_DISABLE_TELEMETRY"}
+    telemetry_on = {k: v for k, v in GUEST_ENV.items() if k not in NO_TELEMETRY}
     off = insn_count.count(prefix, rootfs, plugin, guest, GUEST_ENV).regions[1]
     on = insn_count.count(prefix, rootfs, plugin, guest, telemetry_on).regions[1]
     assert float(np.median(on)) - float(np.median(off)) > 100

@@ -15,7 +15,7 @@ from edgedrive.core.compose import compose_params
 from edgedrive.core.config import ConfigError, from_dict
 from edgedrive.studies.seeds import across_seeds, markdown_table, seed_config, seed_row
 
-from conftest import _dvc, _run, dvc_repro
+from conftest import _dvc, _run
 
 
 def _ep(distance, reward, completed, collision, speed, offset):
@@ -81,7 +81,7 @@ def test_seeds_extra_is_validated(extra) -> None:
 def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
     params = yaml.safe_load((smoke_repo / "params.yaml").read_text())
     extra = params["seeds"]["extra"]
-    proc = dvc_repro("seeds/dvc.yaml", cwd=smoke_repo)
+    proc = _dvc("repro", "seeds/dvc.yaml", cwd=smoke_repo, timeout=2400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     table = json.loads((smoke_repo / "metrics" / "seeds.json").read_text())
     seeds = sorted(int(s) for s in table["seeds"])

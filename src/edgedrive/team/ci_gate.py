@@ -38,9 +38,9 @@ USER_ENV = "EDGEDRIVE_DVC_REMOTE_USER"
 PASSWORD_ENV = "EDGEDRIVE_DVC_REMOTE_PASSWORD"
 PASS, GATE_FAILED, NO_VERDICT = 0, 1, 2
 PIPELINE = "dvc.yaml"
-"""What the job pulls, reproduces and pushes: the main pipeline's stages. The seed study
-(``seeds/dvc.yaml``) is a separate pipeline that is not re-run for every candidate, so its committed
-lock may name outputs no remote holds; a pull of everything failed on them."""
+"""What the job pulls and pushes (and reproduces: ``dvc repro``'s default target): the main pipeline's
+stages. The seed study (``seeds/dvc.yaml``) is a separate pipeline that is not re-run for every
+candidate, so its committed lock may name outputs no remote holds; a pull of everything failed on them."""
 
 
 @dataclass
@@ -236,8 +236,7 @@ def run_job(repo: Path, remote: str | None, out: Path, push: bool = False, allow
                 raise JobError(f"dvc pull from {name} failed (exit {pull.returncode}): the remote lacks the "
                                "trained outputs, or cannot be reached (see dvc.log)")
             record.files["pull"] = files_transferred(pull.stdout)
-            targets = [] if any(not a.startswith("-") for a in repro_args) else [PIPELINE]  # the caller's, if any
-            repro = _timed(record, "repro", ["repro", *repro_args, *targets], repo, log)
+            repro = _timed(record, "repro", ["repro", *repro_args], repo, log)  # no target: dvc.yaml
             record.stages_run = stages_run(repro.stdout)
             record.stages_restored = stages_restored(repro.stdout)
             record.failed_stage = failed_stage(repro.stdout) if repro.returncode else None
