@@ -130,10 +130,7 @@ def register(cfg, client, gate_run, inputs, results: list[Verdict], champion: Ch
                 mlflow.log_metrics(metrics, model_id=info.model_id)
                 text = description(precision, results, figures, champion)
                 client.set_logged_model_tags(info.model_id, {"mlflow.note.content": text})  # the model page's description
-                try:
-                    client.get_registered_model(name)
-                except mlflow.exceptions.MlflowException:
-                    client.create_registered_model(name, description=_model_description(precision))
+                ensure_registered_model(client, name, _model_description(precision))
                 verdict = ("true" if passed else "false") if precision == GATED else "not gated"
                 mv = mlflow.register_model(info.model_uri, name, tags={
                     "precision": precision, "gates_passed": verdict,
@@ -142,6 +139,24 @@ def register(cfg, client, gate_run, inputs, results: list[Verdict], champion: Ch
             client.set_registered_model_alias(name, CANDIDATE, mv.version)
             versions[name] = str(mv.version)
     return versions
+
+
+def ensure_registered_model(client, name: str, text: str) -> bool:
+    """Create registered model ``name`` with description ``text`` unless it exists; True if this call made it.
+
+    Create first and take "already exists" as done: a look-up before the create leaves a window in which a
+    parallel gate (two ``dvc exp`` queue workers on one store) creates the model, and the second create failed
+    that experiment (UNIQUE constraint on registered_models). A prompt of that name is still an error."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.protos.databricks_pb2 import RESOURCE_ALREADY_EXISTS, ErrorCode
+
+    try:
+        client.create_registered_model(name, description=text)
+        return True
+    except MlflowException as e:
+        if e.error_code != ErrorCode.Name(RESOURCE_ALREADY_EXISTS) or "prompt" in str(e):
+            raise
+        return False
 
 
 def _model_description(precision: str) -> str:
