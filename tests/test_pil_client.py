@@ -107,12 +107,17 @@ class FakeEdge:
         assert frame is not None and frame.header.msg_type == p.MessageType.OBSERVATION
         return frame
 
-    def answer(self, *, seq: int | None = None, compute_s: float = 1e-4, policy=None) -> int:
-        """Answer the next observation: [0.5, 0.1], or ``policy(nav)``."""
+    def answer(self, *, seq: int | None = None, compute_s: float | None = None, policy=None) -> int:
+        """Answer the next observation: [0.5, 0.1], or ``policy(nav)``, reporting ``compute_s`` or, by
+        default, the time it took from the observation read to the reply encoded, as the real server
+        does (a fixed figure can exceed a loopback round trip of tens of microseconds)."""
         frame = self.observation()
+        start = time.perf_counter()
         action = np.array([0.5, 0.1], np.float32)
         if policy is not None:
             action = policy(p.decode_observation(frame, pixels_shape=(80, 160, 3), nav_len=5)[2])
+        if compute_s is None:
+            compute_s = time.perf_counter() - start
         self.write(p.encode_action(frame.header.seq if seq is None else seq, action, compute_s, action))
         return frame.header.seq
 
@@ -218,7 +223,7 @@ def test_a_trickled_reply_is_bounded_as_a_whole_by_the_reply_timeout():
     def script(edge):
         edge.handshake()
         seq = edge.observation().header.seq
-        frame = edge.session.seal(p.encode_action(seq, np.zeros(2, np.float32), 1e-4, np.zeros(2, np.float32)))
+        frame = edge.session.seal(p.encode_action(seq, np.zeros(2, np.float32), 0.0, np.zeros(2, np.float32)))
         for byte in frame:
             edge.conn.sendall(bytes([byte]))
             time.sleep(0.1)
@@ -277,7 +282,7 @@ def test_a_reply_to_a_seq_never_sent_is_refused():
     def script(edge):
         edge.handshake()
         asked = edge.observation().header.seq
-        edge.write(p.encode_action(asked + 5, np.zeros(2, np.float32), 1e-4))
+        edge.write(p.encode_action(asked + 5, np.zeros(2, np.float32), 0.0))
         edge.until_closed()
 
     with _client(FakeEdge(script, key=KEY)) as client:
@@ -290,7 +295,7 @@ def test_a_second_reply_to_the_same_request_is_refused():
     def script(edge):
         edge.handshake()
         asked = edge.answer()
-        edge.write(p.encode_action(asked, np.zeros(2, np.float32), 1e-4))
+        edge.write(p.encode_action(asked, np.zeros(2, np.float32), 0.0))
         edge.until_closed()
 
     with _client(FakeEdge(script), key=None) as client:
@@ -305,7 +310,7 @@ def test_an_unsealed_or_altered_reply_is_refused(tamper):
     def script(edge):
         edge.handshake()
         seq = edge.observation().header.seq
-        frame = p.encode_action(seq, np.zeros(2, np.float32), 1e-4)
+        frame = p.encode_action(seq, np.zeros(2, np.float32), 0.0)
         if tamper == "unsealed":
             edge.write(frame, seal=False)
         else:
