@@ -44,6 +44,10 @@ RUN useradd --system --no-create-home --uid 10001 edge
 USER 10001
 WORKDIR /opt/edgedrive
 
+# onnxruntime's telemetry off, as on every edge node the pipeline starts (edgedrive.pi.rootfs.NO_TELEMETRY):
+# its events add work inside the timed and counted inferences, and a Pi has no reason to send them.
+ENV ORT_DISABLE_TELEMETRY=1
+
 EXPOSE 7000
 VOLUME ["/models", "/keys"]
 # Healthy while the server listens (read from /proc/net/tcp: a probe never takes the PIL client's place).

@@ -20,7 +20,7 @@ import yaml
 from edgedrive.pi import containers
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.pi.rootfs import GUEST_EDGE, PI4_CPUINFO, Bind
+from edgedrive.pi.rootfs import GUEST_EDGE, NO_TELEMETRY, PI4_CPUINFO, Bind
 from conftest import copy_smoke_repo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,6 +220,8 @@ def test_edge_image_is_arm64_non_root_with_a_healthcheck_and_only_the_edge_packa
     assert meta["Config"]["User"] == "10001"
     assert "7000/tcp" in meta["Config"]["ExposedPorts"]
     assert meta["Config"]["Entrypoint"] == ["python", "-m", "edgedrive.edge.server"]
+    # telemetry off in the image itself, so a Pi that runs it without the pipeline's -e has it off too
+    assert {f"{k}={v}" for k, v in NO_TELEMETRY.items()} <= set(meta["Config"]["Env"])
     assert meta["Config"]["Cmd"] == _dockerfile_instruction("CMD") and set(meta["Config"]["Volumes"]) == {"/models", "/keys"}
     health = meta.get("Healthcheck") or meta["Config"].get("Healthcheck")  # podman: top level
     assert health and health["Test"][-3:] == ["python", "-m", "edgedrive.edge.health"]
