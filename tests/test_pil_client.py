@@ -703,9 +703,15 @@ def test_authenticated_lockstep_against_the_real_server(tmp_path, caplog):
             # a second client while the first is served: BUSY
             with pytest.raises(EdgeBusy, match="edge busy with another client"):
                 client_for(node, edge).connect()
-            node.stall(0.5)
-            _, _, t = client.request(PIXELS, NAV)
-            assert t["round_trip"] >= 0.45
+            # a frozen edge answers nothing until it goes on: stalled far longer than the test waits and
+            # resumed by hand, so a busy machine that delays this thread cannot let the timer resume it first
+            node.stall(600.0)
+            client.send(PIXELS, NAV)
+            assert not client.ready(0.5)
+            node._resume_timer.cancel()
+            node._resume()
+            _, reply = client.receive()
+            assert reply.round_trip_s >= 0.5
         # one at a time: a client without the key, then one with another key, are refused
         with pytest.raises(EdgeAuthFailed):
             EdgeClient(node.host, node.port, 10.0, 10.0).connect()
