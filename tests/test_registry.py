@@ -25,7 +25,11 @@ import yaml
 from conftest import _run, copy_smoke_repo, free_port
 from edgedrive.edge import auth
 
-pytestmark = pytest.mark.slow
+# One worker for the whole module under pytest-xdist: its tests share one module-scoped MLflow server and
+# build on each other in file order (the browser test promotes the champion the next gate and deploy
+# read). Spread over two workers, each worker started its own server, and a fresh-clone CI's next-gate
+# test found no champion on its own (HTTP 400).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("registry")]
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("emulated.rmse_vs_fp32", "host.inference_ms", "emulated.inference_ms", "emulated.insns_per_frame",
            "emulated.encoder_insns_per_frame", "emulated.actor_insns_per_frame", "pi4_estimated.ms_optimistic",
