@@ -1,13 +1,14 @@
-"""Creating a registered model is safe when another gate made it first: two queued experiments on one
-MLflow store (``dvc queue start -j 2``) reach the create at the same moment, and the later one used to
-fail its gate on the store's UNIQUE constraint. A real SQLite store, no server."""
+"""Creating a registered model, and setting an alias, are safe when another gate did it first: two queued
+experiments on one MLflow store (``dvc queue start -j 2``) reach the create (or the alias) at the same
+moment, and the later one used to fail its gate on the store's UNIQUE constraint. A real SQLite store,
+no server."""
 
 from __future__ import annotations
 
 import mlflow
 import pytest
 
-from edgedrive.evaluate.registry import ensure_registered_model
+from edgedrive.evaluate.registry import ensure_registered_model, set_alias
 
 
 @pytest.fixture
@@ -34,3 +35,42 @@ def test_a_prompt_of_that_name_is_still_an_error(client):
     client.register_prompt("edgedrive-fp16", template="drive {{ track }}")
     with pytest.raises(mlflow.exceptions.MlflowException, match="prompt"):
         ensure_registered_model(client, "edgedrive-fp16", "a model")
+
+
+class _RacedOnce:
+    """A real client whose first alias write loses the race as MLflow's SQL store loses it: the parallel
+    gate inserted the alias between this store call's look-up and its insert."""
+
+    def __init__(self, client, other):
+        self.client, self.other, self.calls = client, other, 0
+
+    def set_registered_model_alias(self, name, alias, version):
+        self.calls += 1
+        if self.calls == 1:
+            self.other.set_registered_model_alias(name, alias, "1")  # theirs, first
+            raise mlflow.exceptions.MlflowException(
+                "(sqlite3.IntegrityError) UNIQUE constraint failed: registered_model_aliases.workspace, "
+                "registered_model_aliases.name, registered_model_aliases.alias")
+        return self.client.set_registered_model_alias(name, alias, version)
+
+
+def _two_versions(client):
+    client.create_registered_model("edgedrive-int8")
+    for _ in range(2):
+        client.create_model_version("edgedrive-int8", "file:///tmp/none")
+
+
+def test_an_alias_set_by_another_gate_in_between_is_set_again_to_ours(client, tmp_path):
+    _two_versions(client)
+    other = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    raced = _RacedOnce(client, other)
+    set_alias(raced, "edgedrive-int8", "candidate", "2")
+    assert raced.calls == 2  # retried once, and the alias now exists, so the retry updates it
+    assert str(client.get_model_version_by_alias("edgedrive-int8", "candidate").version) == "2"  # the last writer's
+
+
+def test_any_other_alias_error_is_raised(client):
+    _two_versions(client)
+    with pytest.raises(mlflow.exceptions.MlflowException) as raised:
+        set_alias(client, "edgedrive-int8", "candidate", "7")  # no such version
+    assert "UNIQUE" not in str(raised.value)

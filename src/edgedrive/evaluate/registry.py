@@ -136,7 +136,7 @@ def register(cfg, client, gate_run, inputs, results: list[Verdict], champion: Ch
                     "precision": precision, "gates_passed": verdict,
                     "verdict_source": "display only: promote and deploy recompute the verdict from this version's run"})
                 client.update_model_version(name, mv.version, description=text)
-            client.set_registered_model_alias(name, CANDIDATE, mv.version)
+            set_alias(client, name, CANDIDATE, mv.version)
             versions[name] = str(mv.version)
     return versions
 
@@ -157,6 +157,26 @@ def ensure_registered_model(client, name: str, text: str) -> bool:
         if e.error_code != ErrorCode.Name(RESOURCE_ALREADY_EXISTS) or "prompt" in str(e):
             raise
         return False
+
+
+ALIAS_TRIES = 5
+
+
+def set_alias(client, name: str, alias: str, version: str) -> None:
+    """Point ``alias`` of ``name`` at ``version``, as ``set_registered_model_alias`` does, when another
+    process sets the same alias at the same moment. MLflow's SQL store looks the alias up and inserts it
+    when absent, so two parallel gates (``dvc exp`` queue workers on one store) both inserted and the
+    second failed on the UNIQUE constraint of registered_model_aliases. The alias then exists, and
+    setting it again updates it: the last writer wins, as when the gates run one after the other."""
+    from mlflow.exceptions import MlflowException
+
+    for attempt in range(ALIAS_TRIES):
+        try:
+            client.set_registered_model_alias(name, alias, version)
+            return
+        except MlflowException as e:
+            if "UNIQUE constraint failed: registered_model_aliases" not in str(e) or attempt == ALIAS_TRIES - 1:
+                raise
 
 
 def _model_description(precision: str) -> str:
@@ -273,7 +293,7 @@ def promote(version: str, precision: str = GATED, tracking_uri: str | None = Non
         shown = mv.tags.get("gates_passed")
         raise StageError(f"refusing to promote {name} version {version}: {check.reason()}"
                          + (f" (its gates_passed tag says {shown!r}: tags are display only)" if shown == "true" else ""))
-    client.set_registered_model_alias(name, CHAMPION, str(version))
+    set_alias(client, name, CHAMPION, str(version))
     return f"{name} version {version} is now {CHAMPION} ({len(check.verdicts)} gates recomputed from run {check.run_id})"
 
 
