@@ -19,11 +19,30 @@ env:
   traffic_max_speed_kmh: 30.0
   spawn_clearance_m: 25.0
   restart_from_checkpoint: true
+  track: racetrack
+  train_set:
+    tracks: []
+    generated: 0
+    generated_seed: 1000
+    other_vehicles_min: 3
+    other_vehicles_max: 3
   image:
     width: 160
     height: 80
     pixels_per_m: 2.0
     ego_column: 48
+  generator:
+    curves_min: 4
+    curves_max: 8
+    right_curves_max: 2
+    curve_min_deg: 30.0
+    curve_max_deg: 180.0
+    radius_min_m: 15.0
+    radius_max_m: 40.0
+    straight_min_m: 10.0
+    straight_max_m: 60.0
+    lane_width_m: 5.0
+    lanes: 2
 collect:
   frames: 12000
   shard_size: 1000

@@ -44,6 +44,21 @@ def _require_choice(key: str, value: str, allowed: tuple[str, ...]) -> None:
         raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
 
 
+TRACK_RACETRACK = "racetrack"
+TRACK_GENERATED = "generated:"
+
+
+def check_track_spec(key: str, spec: str) -> None:
+    """A track spec is ``racetrack``, ``generated:SEED`` (SEED a non-negative integer) or a ``.yaml``
+    description's path; ConfigError naming ``key`` otherwise (whether the file exists and its geometry
+    are checked when the track is built)."""
+    if spec == TRACK_RACETRACK or spec.endswith((".yaml", ".yml")):
+        return
+    if spec.startswith(TRACK_GENERATED) and spec[len(TRACK_GENERATED):].isdigit():
+        return
+    raise ConfigError(f"{key} must be racetrack, generated:SEED or the path of a .yaml track description, got {spec!r}")
+
+
 @dataclass
 class ImageConfig:
     """The ego-centred semantic camera."""
@@ -65,6 +80,95 @@ class ImageConfig:
         _require_positive(self)
         if not 0 <= self.ego_column < self.width:
             raise ConfigError(f"env.image.ego_column must lie in [0, env.image.width), got {self.ego_column}")
+
+
+@dataclass
+class TrackGeneratorConfig:
+    """The ranges random tracks are drawn from (``edgedrive.sim.track_generator``): a loop of straights
+    and curves, each curve followed by a straight."""
+
+    curves_min: int
+    """Fewest curves of a track."""
+    curves_max: int
+    """Most curves of a track."""
+    right_curves_max: int
+    """Most curves that turn right (the rest turn left: the loop runs anticlockwise)."""
+    curve_min_deg: float
+    """Smallest turn of one curve."""
+    curve_max_deg: float
+    """Largest turn of one curve."""
+    radius_min_m: float
+    """Smallest curve radius (of lane 0, the leftmost lane)."""
+    radius_max_m: float
+    """Largest curve radius."""
+    straight_min_m: float
+    """Shortest straight between two curves."""
+    straight_max_m: float
+    """Longest straight."""
+    lane_width_m: float
+    """Width of each lane."""
+    lanes: int
+    """Number of lanes."""
+
+    PREFIX: ClassVar[str] = "env.generator"
+    POSITIVE: ClassVar[tuple[str, ...]] = (
+        "curves_min", "curve_min_deg", "radius_min_m", "straight_min_m", "lane_width_m", "lanes",
+    )
+
+    def check(self) -> None:
+        """ConfigError naming the key of a range that is empty or out of order, or a loop that cannot
+        close (fewer than 3 curves, a curve turn over 360 degrees, more right curves than leave 2 left)."""
+        _require_positive(self)
+        for low, high in (("curves_min", "curves_max"), ("curve_min_deg", "curve_max_deg"),
+                          ("radius_min_m", "radius_max_m"), ("straight_min_m", "straight_max_m")):
+            if getattr(self, low) > getattr(self, high):
+                raise ConfigError(f"env.generator.{low} must be <= env.generator.{high}")
+        if self.curves_min < 3:
+            raise ConfigError(f"env.generator.curves_min must be >= 3 (a loop of straights needs 3 curves), got {self.curves_min}")
+        if self.curve_max_deg > 360:
+            raise ConfigError(f"env.generator.curve_max_deg must be <= 360, got {self.curve_max_deg}")
+        if not 0 <= self.right_curves_max <= self.curves_max - 2:
+            raise ConfigError(
+                f"env.generator.right_curves_max must lie in [0, curves_max - 2 = {self.curves_max - 2}], got {self.right_curves_max}"
+            )
+
+
+@dataclass
+class TrackSetConfig:
+    """A set of roads and a traffic range: the training distribution (``env.train_set``) or one of the
+    evaluation sets (``dataset.sets``)."""
+
+    tracks: list[str]
+    """Track specs (``racetrack``, ``generated:SEED`` or a description's path), in this order."""
+    generated: int
+    """Then this many generated tracks: ``generated:G``, ``generated:G+1``, ... with G = generated_seed."""
+    generated_seed: int
+    """Seed of the first generated track of the set."""
+    other_vehicles_min: int
+    """Fewest other vehicles of an episode."""
+    other_vehicles_max: int
+    """Most other vehicles of an episode (drawn uniformly in [min, max] per episode)."""
+
+    def specs(self) -> list[str]:
+        """The set's track specs in order: the listed ones, then the generated ones."""
+        return [*self.tracks, *(f"{TRACK_GENERATED}{self.generated_seed + i}" for i in range(self.generated))]
+
+    def generated_seeds(self) -> set[int]:
+        """Seeds of every generated track in the set (listed ones included)."""
+        seeds = {self.generated_seed + i for i in range(self.generated)}
+        seeds |= {int(t[len(TRACK_GENERATED):]) for t in self.tracks if t.startswith(TRACK_GENERATED)}
+        return seeds
+
+    def check_as(self, key: str) -> None:
+        """ConfigError naming ``key``'s field: a bad spec, a negative count or seed, a traffic range out
+        of order."""
+        for i, spec in enumerate(self.tracks):
+            check_track_spec(f"{key}.tracks[{i}]", spec)
+        if self.generated < 0 or self.generated_seed < 0:
+            raise ConfigError(f"{key}.generated and {key}.generated_seed must be >= 0")
+        if not 0 <= self.other_vehicles_min <= self.other_vehicles_max:
+            raise ConfigError(f"{key}: 0 <= other_vehicles_min <= other_vehicles_max must hold, got "
+                              f"{self.other_vehicles_min}, {self.other_vehicles_max}")
 
 
 @dataclass
@@ -111,7 +215,16 @@ class EnvConfig:
     """Other vehicles are placed at least this far from the ego and from each other."""
     restart_from_checkpoint: bool
     """Training mode: after a failure the next episode starts at the last checkpoint reached."""
+    track: str
+    """The road: ``racetrack`` (highway-env's racetrack-v1 loop), ``generated:SEED`` (a random track drawn
+    from ``env.generator``'s ranges with that seed) or the path of a track description (YAML: see
+    ``edgedrive.sim.track_geometry.from_mapping``)."""
+    train_set: TrackSetConfig
+    """Training mode (collect, train_ppo): each episode that starts at the route's start draws its road and
+    its traffic from this set; an empty set (no tracks, none generated) trains on ``track`` with
+    ``other_vehicles``."""
     image: ImageConfig
+    generator: TrackGeneratorConfig
 
     PREFIX: ClassVar[str] = "env"
     POSITIVE: ClassVar[tuple[str, ...]] = (
@@ -140,7 +253,10 @@ class EnvConfig:
             raise ConfigError(f"env.other_vehicles must be >= 0, got {self.other_vehicles}")
         if not 0 < self.traffic_min_speed_kmh <= self.traffic_max_speed_kmh:
             raise ConfigError("env.traffic_min_speed_kmh must be > 0 and <= env.traffic_max_speed_kmh")
+        check_track_spec("env.track", self.track)
+        self.train_set.check_as("env.train_set")
         self.image.check()
+        self.generator.check()
 
 
 @dataclass

@@ -10,6 +10,11 @@ Action: 2 float32 in [-1, 1]: throttle (longitudinal: -1 full brake .. 1 full ac
 In training mode, after an episode that did not finish the route the next one starts at the last
 checkpoint reached (every ``checkpoint_every_m``); after a finished route, and always in evaluation
 mode, an episode starts at the route's start.
+
+The road is ``env.track`` with ``env.other_vehicles`` of traffic, unless ``reset(options=...)`` names
+a ``track`` and ``other_vehicles``. In training mode with a non-empty ``env.train_set``, every episode
+that starts at the route's start draws its road and traffic from that set instead (a resumed episode
+keeps its road); the draws come from their own generator, seeded by ``reset(seed=...)``.
 """
 
 from __future__ import annotations
@@ -44,7 +49,10 @@ class DriveEnv(gym.Env):
         self.sim = RacetrackSim(cfg)
         assert self.sim.route is not None
         self.route: Route = self.sim.route
-        self.renderer = SemanticRenderer(self.sim.road.network, cfg.image)
+        self._renderers = {cfg.track: SemanticRenderer(self.sim.road.network, cfg.image)}
+        self.renderer = self._renderers[cfg.track]
+        self.train_specs = cfg.train_set.specs() if training else []
+        self._set_rng = np.random.default_rng(0)
         h, w = cfg.image.height, cfg.image.width
         self.observation_space = spaces.Dict(
             {
@@ -59,10 +67,13 @@ class DriveEnv(gym.Env):
     # ---- episode bookkeeping -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
+        if seed is not None:
+            self._set_rng = np.random.default_rng(seed)
         options = options or {}
         start_m = float(options.get("route_start_m", self._resume_at_m if self.training else 0.0))
         if not 0.0 <= start_m < self.cfg.route_length_m:
             raise ValueError(f"route_start_m must lie in [0, {self.cfg.route_length_m}), got {start_m}")
+        self._select_road(options, drawn=start_m == 0.0 and bool(self.train_specs))
         self.sim.spawn_loop_m = (self.cfg.start_longitudinal_m + start_m) % self.route.length
         if seed is not None or not self._started:
             seed = int(self.np_random.integers(2**31 - 1)) if seed is None else seed
@@ -79,6 +90,21 @@ class DriveEnv(gym.Env):
         pose = self._pose()
         self._last_loop_m = pose.loop_m
         return self._observe(pose), self._info(pose, "running")
+
+    def _select_road(self, options: dict, drawn: bool) -> None:
+        """The road and traffic of the episode about to start: the options' if given, a draw from
+        ``env.train_set`` at a training episode's route start, else the current ones."""
+        track, traffic = self.sim.track, self.sim.other_vehicles
+        if drawn:
+            s = self.cfg.train_set
+            track = self.train_specs[int(self._set_rng.integers(len(self.train_specs)))]
+            traffic = int(self._set_rng.integers(s.other_vehicles_min, s.other_vehicles_max + 1))
+        track = str(options.get("track", track))
+        traffic = int(options.get("other_vehicles", traffic))
+        self.route = self.sim.select(track, traffic)
+        if track not in self._renderers:
+            self._renderers[track] = SemanticRenderer(self.sim.road_of(track)[0], self.cfg.image)
+        self.renderer = self._renderers[track]
 
     def _pose(self) -> Pose:
         ego = self.sim.vehicle

@@ -14,7 +14,8 @@ from highway_env.envs.racetrack_env import ConnectedLaneRacetrackEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
-from edgedrive.core.config import EnvConfig
+from edgedrive.core.config import TRACK_RACETRACK, EnvConfig
+from edgedrive.sim import tracks
 from edgedrive.sim.route import Route
 
 KMH_PER_MS = 3.6
@@ -57,22 +58,48 @@ class TrafficVehicle(IDMVehicle):
 
 
 class RacetrackSim(ConnectedLaneRacetrackEnv):
-    """The racetrack road and its vehicles; ``DriveEnv`` owns observation, reward and terminations."""
+    """The road and its vehicles; ``DriveEnv`` owns observation, reward and terminations.
+
+    The road is ``env.track`` until :meth:`select` picks another one (it takes effect at the next
+    reset): highway-env's racetrack-v1 loop, or a generated or described track (:mod:`edgedrive.sim.tracks`).
+    Each road's network and route are built once and kept."""
 
     def __init__(self, cfg: EnvConfig) -> None:
         self.env_cfg = cfg
+        self.track = cfg.track
+        self.other_vehicles = cfg.other_vehicles
         self.route: Route | None = None
         self.spawn_loop_m = cfg.start_longitudinal_m
-        self._network: RoadNetwork | None = None
+        self._roads: dict[str, tuple[RoadNetwork, Route]] = {}
         super().__init__(config=highway_config(cfg))
 
+    def select(self, track: str, other_vehicles: int) -> Route:
+        """Drive on ``track`` with ``other_vehicles`` from the next reset on; that road's route."""
+        if other_vehicles < 0:
+            raise ValueError(f"other_vehicles must be >= 0, got {other_vehicles}")
+        self.track, self.other_vehicles = track, other_vehicles
+        return self.road_of(track)[1]
+
+    def road_of(self, track: str) -> tuple[RoadNetwork, Route]:
+        """The network and route of ``track``, built on first use."""
+        if track not in self._roads:
+            if track == TRACK_RACETRACK:
+                super()._make_road()
+                net = self.road.network
+            else:
+                net = tracks.network(track, self.env_cfg.generator)
+            lanes = len(next(iter(next(iter(net.graph.values())).values())))
+            if not 0 <= self.env_cfg.route_lane < lanes:
+                raise ValueError(f"env.route_lane is {self.env_cfg.route_lane} but track {track} has {lanes} lane(s)")
+            self._roads[track] = (net, Route(net, lane_id=self.env_cfg.route_lane))
+        return self._roads[track]
+
     def _make_road(self) -> None:
-        if self._network is None:
-            super()._make_road()
-            self._network = self.road.network
-        else:  # the geometry never changes: reuse it
+        fresh = self.track not in self._roads and self.track == TRACK_RACETRACK
+        network, self.route = self.road_of(self.track)
+        if not fresh:  # racetrack-v1's first build made self.road itself; otherwise wrap the kept network
             self.road = Road(
-                network=self._network,
+                network=network,
                 np_random=self.np_random,
                 record_history=False,
                 neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
@@ -80,8 +107,7 @@ class RacetrackSim(ConnectedLaneRacetrackEnv):
 
     def _make_vehicles(self) -> None:
         cfg = self.env_cfg
-        if self.route is None:
-            self.route = Route(self.road.network, lane_id=cfg.route_lane)
+        assert self.route is not None
         rng = self.np_random
         lane_index, s = self.route.locate(self.spawn_loop_m)
         lane = self.road.network.get_lane(lane_index)
@@ -90,12 +116,11 @@ class RacetrackSim(ConnectedLaneRacetrackEnv):
         )
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
-        lanes_per_edge = len(self.road.network.graph["a"]["b"])
-        for _ in range(cfg.other_vehicles):
+        for _ in range(self.other_vehicles):
             for _try in range(SPAWN_TRIES):
                 loop_m = rng.uniform(0.0, self.route.length)
                 (a, b, _), s_route = self.route.locate(loop_m)
-                index = (a, b, int(rng.integers(lanes_per_edge)))
+                index = (a, b, int(rng.integers(len(self.road.network.graph[a][b]))))
                 other_lane = self.road.network.get_lane(index)
                 s_other = min(s_route, other_lane.length - 0.1)
                 position = other_lane.position(s_other, 0.0)
@@ -103,8 +128,8 @@ class RacetrackSim(ConnectedLaneRacetrackEnv):
                     break
             else:
                 raise RuntimeError(
-                    f"could not place {cfg.other_vehicles} vehicles {cfg.spawn_clearance_m} m apart on the track: "
-                    "lower env.other_vehicles or env.spawn_clearance_m"
+                    f"could not place {self.other_vehicles} vehicles {cfg.spawn_clearance_m} m apart on track "
+                    f"{self.track}: lower the traffic or env.spawn_clearance_m"
                 )
             speed = rng.uniform(cfg.traffic_min_speed_kmh, cfg.traffic_max_speed_kmh) / KMH_PER_MS
             vehicle = TrafficVehicle.make_on_lane(self.road, index, longitudinal=s_other, speed=speed)
