@@ -21,11 +21,12 @@ env:
   restart_from_checkpoint: true
   track: racetrack
   train_set:
-    tracks: []
-    generated: 0
+    tracks:
+    - racetrack
+    generated: 16
     generated_seed: 1000
-    other_vehicles_min: 3
-    other_vehicles_max: 3
+    other_vehicles_min: 1
+    other_vehicles_max: 6
   image:
     width: 160
     height: 80
@@ -126,6 +127,27 @@ dataset:
   episodes: 10
   sigma: 0.2
   seed: 1234
+  sets:
+    loop:
+      tracks:
+      - racetrack
+      generated: 0
+      generated_seed: 0
+      other_vehicles_min: 3
+      other_vehicles_max: 3
+    heldout:
+      tracks: []
+      generated: 10
+      generated_seed: 900000
+      other_vehicles_min: 3
+      other_vehicles_max: 3
+    dense:
+      tracks:
+      - racetrack
+      generated: 0
+      generated_seed: 0
+      other_vehicles_min: 6
+      other_vehicles_max: 6
 quantize:
   calibration_frames: 512
   calibration_episodes: 2

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from edgedrive.core.compose import compose_params
-from edgedrive.core.config import Config, from_dict
+from edgedrive.core.config import Config, TrackSetConfig, from_dict
 from edgedrive.sim import palette
 from edgedrive.sim.controller import LaneFollower
 from edgedrive.sim.env import OUTCOMES, DriveEnv
@@ -30,7 +30,13 @@ def cfg() -> Config:
     return from_dict(compose_params(["experiment=smoke"]))
 
 
+ONE_ROAD = TrackSetConfig(tracks=[], generated=0, generated_seed=0, other_vehicles_min=0, other_vehicles_max=0)
+"""An empty training set: training mode drives env.track (these tests are about the env on the racetrack;
+tests/test_tracks.py covers the training draws)."""
+
+
 def make_env(cfg: Config, training: bool = True, **env_changes) -> DriveEnv:
+    env_changes.setdefault("train_set", ONE_ROAD)
     return DriveEnv(replace(cfg.env, **env_changes), training=training)
 
 

@@ -382,7 +382,7 @@ class FakeEnv:
     def __init__(self, steps: int) -> None:
         self.steps = steps
 
-    def reset(self, seed):
+    def reset(self, seed, options=None):
         self.applied: list[np.ndarray] = []
         return self._obs(), self._info("running")
 

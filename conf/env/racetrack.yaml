@@ -21,7 +21,7 @@ restart_from_checkpoint: true
 # racetrack | generated:SEED | path/to/description.yaml (edgedrive.sim.track_geometry.from_mapping)
 track: racetrack
 # training mode draws each fresh episode's road and traffic from this set (empty: track, other_vehicles)
-train_set: {tracks: [], generated: 0, generated_seed: 1000, other_vehicles_min: 3, other_vehicles_max: 3}
+train_set: {tracks: [racetrack], generated: 16, generated_seed: 1000, other_vehicles_min: 1, other_vehicles_max: 6}
 image: {width: 160, height: 80, pixels_per_m: 2.0, ego_column: 48}
 # the ranges of generated tracks (generated:SEED here, and the training and held-out sets of `tracks`)
 generator:

@@ -500,13 +500,23 @@ class DatasetConfig:
     """Exploration std of the sampled action (the thesis's evaluation σ)."""
     seed: int
     """Seed of the environment and of the sampling noise (recorded in the dataset)."""
+    sets: dict[str, TrackSetConfig]
+    """The evaluation sets, by name, in report order: ``episodes`` episodes each, episode k on seed
+    ``seed + k``, on the set's k-th track (cycling), with traffic drawn in its range from that seed. No
+    sets: one set, ``default``, on ``env.track`` with ``env.other_vehicles``."""
 
     PREFIX: ClassVar[str] = "dataset"
     POSITIVE: ClassVar[tuple[str, ...]] = ("episodes", "sigma")
 
     def check(self) -> None:
-        """ConfigError naming the key of a value that is not > 0."""
+        """ConfigError naming the key of a value that is not > 0 or of a bad or empty set."""
         _require_positive(self)
+        for name, track_set in self.sets.items():
+            if not name.isidentifier():
+                raise ConfigError(f"dataset.sets: a set's name is an identifier (letters, digits, _), got {name!r}")
+            track_set.check_as(f"dataset.sets.{name}")
+            if not track_set.specs():
+                raise ConfigError(f"dataset.sets.{name} has no track: list some or generate some")
 
 
 @dataclass
@@ -857,10 +867,19 @@ class Config:
                 f"quantize.drive_seed: the calibration and search episodes' seeds {driven.start}..{driven.stop - 1} overlap "
                 f"the evaluation dataset's {evaluation.start}..{evaluation.stop - 1} (or pil.seed): quantize must not see them"
             )
-        if self.pil.episodes > self.dataset.episodes:
+        trained = self.env.train_set.generated_seeds()
+        for name, track_set in self.dataset.sets.items():
+            seen = sorted(trained & track_set.generated_seeds())
+            if seen:
+                raise ConfigError(
+                    f"dataset.sets.{name}: generated track(s) {', '.join(map(str, seen[:5]))} are in env.train_set too; "
+                    "an evaluation set's generated tracks must be ones the agent never trained on"
+                )
+        evaluation_episodes = self.dataset.episodes * max(len(self.dataset.sets), 1)
+        if self.pil.episodes > evaluation_episodes:
             raise ConfigError(
-                f"pil.episodes ({self.pil.episodes}) must be <= dataset.episodes ({self.dataset.episodes}): "
-                "each PIL episode is compared with the host episode of the same seed"
+                f"pil.episodes ({self.pil.episodes}) must be <= the evaluation episodes ({evaluation_episodes}: "
+                "dataset.episodes per set): each PIL episode is compared with the host episode it repeats"
             )
         if not 1 <= self.pil.realtime_episodes <= self.dataset.episodes:
             raise ConfigError(

@@ -17,7 +17,7 @@ from edgedrive.core import atomic, tracking
 from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, EnvConfig
 from edgedrive.edge.models import load_policy_pair
-from edgedrive.sim.episodes import Episode, drive_episode, table_means
+from edgedrive.sim.episodes import DEFAULT_SET, Episode, EpisodeSpec, drive_episode, evaluation_specs, table_means
 from edgedrive.sim.env import DriveEnv
 from edgedrive.core.stage import StageError
 
@@ -49,11 +49,13 @@ def host_policy(bundle_dir: Path, sigma: float, seed: int, threads: int = 1):
 
 
 def bundle_episodes(
-    env_cfg: EnvConfig, bundle_dir: Path, sigma: float, first_seed: int, episodes: int, keep_frames: bool,
-    wrap_env=None, wrap_policy=None,
+    env_cfg: EnvConfig, bundle_dir: Path, sigma: float, first_seed: int, episodes: int | list[EpisodeSpec],
+    keep_frames: bool, wrap_env=None, wrap_policy=None,
 ) -> Iterator[tuple[int, Episode]]:
-    """``episodes`` episodes from the route's start, episode k on seed ``first_seed + k``, driven by the
-    bundle on host onnxruntime sampling with ``sigma`` (its generator seeded with ``first_seed``)."""
+    """Episodes from the route's start driven by the bundle on host onnxruntime sampling with ``sigma``
+    (its generator seeded with ``first_seed``): the given specs in order, or, for a count, episode k on
+    seed ``first_seed + k`` on ``env_cfg``'s road and traffic."""
+    specs = episodes if isinstance(episodes, list) else [EpisodeSpec(first_seed + k) for k in range(episodes)]
     policy = host_policy(bundle_dir, sigma, first_seed)
     if wrap_policy is not None:
         policy = wrap_policy(policy)
@@ -61,8 +63,8 @@ def bundle_episodes(
     if wrap_env is not None:
         env = wrap_env(env)
     try:
-        for ep in range(episodes):
-            yield ep, drive_episode(env, policy, seed=first_seed + ep, keep_frames=keep_frames)
+        for ep, spec in enumerate(specs):
+            yield ep, drive_episode(env, policy, seed=spec.seed, keep_frames=keep_frames, options=spec.options())
     finally:
         env.close()
 
@@ -70,12 +72,29 @@ def bundle_episodes(
 def evaluation_episodes(
     cfg: Config, bundle_dir: Path, keep_frames: bool, wrap_env=None, wrap_policy=None
 ) -> Iterator[tuple[int, Episode]]:
-    """The evaluation episodes (``dataset.episodes`` from the route's start, episode k on seed
-    ``dataset.seed + k``, sampling with ``dataset.sigma``) driven by the bundle on host onnxruntime. One
+    """The evaluation episodes (:func:`~edgedrive.sim.episodes.evaluation_specs`: ``dataset.episodes``
+    per evaluation set, sampling with ``dataset.sigma``) driven by the bundle on host onnxruntime. One
     definition for generate_dataset and for anything compared with it (the seed study, the replay, which
     passes ``wrap_env`` / ``wrap_policy`` to watch the env and the policy)."""
     d = cfg.dataset
-    return bundle_episodes(cfg.env, bundle_dir, d.sigma, d.seed, d.episodes, keep_frames, wrap_env, wrap_policy)
+    specs = evaluation_specs(d, cfg.env)
+    return bundle_episodes(cfg.env, bundle_dir, d.sigma, d.seed, specs, keep_frames, wrap_env, wrap_policy)
+
+
+def set_summaries(rows: list[dict]) -> dict[str, dict]:
+    """Per evaluation set (in the rows' order): the Table 5.6 means, routes completed and collisions,
+    over that set's episodes."""
+    out: dict[str, dict] = {}
+    for name in dict.fromkeys(str(r.get("set", DEFAULT_SET)) for r in rows):
+        mine = [r for r in rows if str(r.get("set", DEFAULT_SET)) == name]
+        out[name] = {
+            "episodes": len(mine),
+            "tracks": sorted({str(r["track"]) for r in mine if r.get("track") is not None}),
+            "mean": table_means(mine, TABLE_56),
+            "completed": int(sum(int(r["completed"]) for r in mine)),
+            "collisions": int(sum(int(r["collision"]) for r in mine)),
+        }
+    return out
 
 
 def write_episode(directory: Path, index: int, episode: Episode) -> dict:
@@ -112,18 +131,19 @@ def generate_dataset_stage(cfg: Config) -> None:
         import mlflow
 
         rows = []
+        specs = evaluation_specs(d, cfg.env)
         with atomic.directory(cfg.paths.dataset) as tmp:
             entries = []
             for ep, episode in evaluation_episodes(cfg, bundle_dir, keep_frames=True):
-                entry = write_episode(tmp, ep, episode)
+                entry = write_episode(tmp, ep, episode) | specs[ep].record()
                 entry["sha256"] = sha256_file(tmp / entry["file"])
                 entries.append(entry)
-                row = {"episode": ep, **episode.summary}
+                row = {"episode": ep, **specs[ep].record(), **episode.summary}
                 rows.append(row)
                 mlflow.log_metrics(
                     {f"episode/{k}": float(v) for k, v in row.items() if isinstance(v, (int, float))}, step=ep
                 )
-                log.info("episode %d: %s", ep, {k: row[k] for k in ("distance_m", "reward", "outcome", "steps")})
+                log.info("episode %d: %s", ep, {k: row[k] for k in ("set", "track", "distance_m", "reward", "outcome", "steps")})
             atomic.write_json(
                 tmp / INDEX,
                 {
@@ -141,8 +161,13 @@ def generate_dataset_stage(cfg: Config) -> None:
             "mean": means,
             "completed": int(sum(int(r["completed"]) for r in rows)),
             "collisions": int(sum(int(r["collision"]) for r in rows)),
+            "sets": set_summaries(rows),
         }
         atomic.write_json(Path(cfg.paths.metrics) / "generate_dataset.json", metrics)
         mlflow.log_metrics({f"host/{k}": v for k, v in means.items()})
         mlflow.log_metrics({"host/completed": metrics["completed"], "host/collisions": metrics["collisions"]})
-        log.info("host fp32 (Table 5.6 columns, means over %d episodes): %s", d.episodes, means)
+        for name, summary in metrics["sets"].items():
+            mlflow.log_metrics({f"host/{name}/{k}": v for k, v in summary["mean"].items()})
+            mlflow.log_metrics({f"host/{name}/completed": summary["completed"], f"host/{name}/collisions": summary["collisions"]})
+            log.info("host fp32, set %s (%d episodes): %d completed, %d collisions, means %s", name,
+                     summary["episodes"], summary["completed"], summary["collisions"], summary["mean"])

@@ -101,15 +101,16 @@ class RealtimeTally:
 
 
 def drive_realtime(env, client: EdgeClient, hz: float, seed: int, *, safe_after_s: float, abort_after_s: float,
-                   clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
+                   options: dict | None = None, clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep):
     """One episode in real-time mode (see the module's docstring): the simulator ticks every 1/hz s of
     wall-clock time; at most one request is in flight; only an answer within the tick of its request is
     applied, SAFE_ACTION after ``safe_after_s`` without one; EdgeLost after ``abort_after_s`` without any
-    answer. Edge failures raise EpisodeAborted with the steps driven."""
+    answer. Edge failures raise EpisodeAborted with the steps driven. ``options`` may name the road and
+    traffic (``EpisodeSpec.options``)."""
     from edgedrive.sim.episodes import Episode, EpisodeAborted, StepLog
 
     period = 1.0 / hz
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
     action = np.zeros(2, np.float32)  # until the first answer: no throttle, steering straight
     tally, record, round_trips = RealtimeTally(), StepLog(), []
     in_flight: tuple[int, int, float] | None = None  # (seq, the tick it asks about, sent at)
@@ -184,7 +185,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
     """Start the edge node, drive the closed-loop episodes, return the report (raises StageError when
     the edge node fails; nothing is written then). ``stall=(after_s, seconds)`` freezes the edge process
     that long into every episode (the stall trial)."""
-    from edgedrive.sim.episodes import EpisodeAborted, drive_episode, table_means
+    from edgedrive.sim.episodes import EpisodeAborted, EpisodeSpec, drive_episode, round_robin, table_means
     from edgedrive.sim.env import DriveEnv
 
     p = cfg.pil
@@ -192,27 +193,34 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
     host_path = Path(cfg.paths.metrics) / "generate_dataset.json"
     if not host_path.is_file():
         raise FileNotFoundError(f"host baseline not found: {host_path} (run the generate_dataset stage)")
-    # the host episodes with the same seeds (PIL episode k drives dataset episode k's start and traffic)
-    host_rows = json.loads(host_path.read_text())["episodes"][: p.episodes]
+    # pil.episodes of the host's evaluation episodes, taken in turn from each evaluation set; each is
+    # driven again with the same seed, road and traffic, and the ratios compare the same episodes
+    all_rows = json.loads(host_path.read_text())["episodes"]
+    specs = [EpisodeSpec.from_record(r) if "seed" in r else EpisodeSpec(cfg.dataset.seed + i) for i, r in enumerate(all_rows)]
+    chosen = round_robin(specs, p.episodes)
+    if len(chosen) < p.episodes:
+        raise StageError(f"pil.episodes is {p.episodes} but {host_path} has {len(chosen)} episodes: run generate_dataset again")
+    host_rows = [all_rows[i] for i in chosen]
     host = table_means(host_rows, ["distance_m", "reward"])
     env = DriveEnv(cfg.env, training=False)
     rows: list[dict] = []
     timings: dict[str, list[np.ndarray]] = {}
     with EdgeNode(cfg.edge, bundle_dir, p.sigma, p.seed, p.deterministic) as node:
         with client_for(node, cfg.edge) as client:
-            for ep in range(p.episodes):
-                seed = cfg.dataset.seed + ep  # the same starts and traffic as the host baseline
+            for ep, index in enumerate(chosen):
+                spec = specs[index]
+                seed = spec.seed
                 timer = threading.Timer(stall[0], node.stall, (stall[1],)) if stall else None
                 try:
                     if timer is not None:
                         timer.start()
                     if p.mode == "lockstep":
-                        episode = drive_episode(env, client.request, seed=seed, keep_frames=False)
+                        episode = drive_episode(env, client.request, seed=seed, keep_frames=False, options=spec.options())
                     else:
-                        episode = drive_realtime(env, client, p.realtime_hz, seed=seed,
+                        episode = drive_realtime(env, client, p.realtime_hz, seed=seed, options=spec.options(),
                                                  safe_after_s=p.safe_after_ms / 1e3, abort_after_s=p.abort_after_s)
                 except EdgeLost as exc:
-                    rows.append({"episode": ep, **exc.summary})
+                    rows.append({"episode": ep, "dataset_episode": index, **spec.record(), **exc.summary})
                     raise PilFailed(ep, exc.steps, f"{exc} ({_process_state(node)})", "edge_lost", rows) from None
                 except (EpisodeAborted, EdgeDead) as exc:
                     reason = exc.reason if isinstance(exc, EpisodeAborted) else str(exc)
@@ -221,7 +229,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
                 finally:
                     if timer is not None:
                         timer.cancel()
-                rows.append({"episode": ep, **episode.summary})
+                rows.append({"episode": ep, "dataset_episode": index, **spec.record(), **episode.summary})
                 for key, values in episode.arrays.items():
                     if key.endswith("_s"):
                         timings.setdefault(key[:-2], []).append(values)

@@ -9,7 +9,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edgedrive.core.config import DatasetConfig, EnvConfig
 from edgedrive.sim.env import OUTCOMES, DriveEnv
+
+DEFAULT_SET = "default"
 
 # policy(pixels, nav) -> (action, mean, timings in seconds by name)
 Policy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, dict[str, float]]]
@@ -22,6 +25,75 @@ class EpisodeAborted(RuntimeError):
         super().__init__(reason)
         self.reason = reason
         self.steps = steps
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Which episode to drive: its seed (the start's traffic placement and the simulator's randomness),
+    its road and its traffic (None: the env's current ones), and the evaluation set it belongs to."""
+
+    seed: int
+    track: str | None = None
+    other_vehicles: int | None = None
+    set: str = DEFAULT_SET
+
+    def options(self) -> dict:
+        """``DriveEnv.reset``'s options for this episode."""
+        out: dict = {}
+        if self.track is not None:
+            out["track"] = self.track
+        if self.other_vehicles is not None:
+            out["other_vehicles"] = self.other_vehicles
+        return out
+
+    def record(self) -> dict:
+        """The spec as a table row's fields."""
+        return {"set": self.set, "seed": self.seed, "track": self.track, "other_vehicles": self.other_vehicles}
+
+    @classmethod
+    def from_record(cls, row: dict) -> "EpisodeSpec":
+        return cls(int(row["seed"]), row.get("track"), row.get("other_vehicles"), str(row.get("set", DEFAULT_SET)))
+
+
+def evaluation_specs(dataset: DatasetConfig, env: EnvConfig) -> list[EpisodeSpec]:
+    """The evaluation episodes, set after set: ``dataset.episodes`` per set, episode k on seed
+    ``dataset.seed + k`` and the set's track k (cycling through them), with a traffic count drawn in the
+    set's range from a generator seeded by that seed. No sets: ``env.track`` and ``env.other_vehicles``."""
+    if not dataset.sets:
+        return [EpisodeSpec(dataset.seed + k, env.track, env.other_vehicles) for k in range(dataset.episodes)]
+    specs = []
+    for name, track_set in dataset.sets.items():
+        tracks = track_set.specs()
+        for k in range(dataset.episodes):
+            seed = dataset.seed + k
+            low, high = track_set.other_vehicles_min, track_set.other_vehicles_max
+            traffic = low if low == high else int(np.random.default_rng(seed).integers(low, high + 1))
+            specs.append(EpisodeSpec(seed, tracks[k % len(tracks)], traffic, name))
+    return specs
+
+
+def training_specs(env: EnvConfig, first_seed: int, episodes: int) -> list[EpisodeSpec]:
+    """Episodes on the training distribution in evaluation mode (train_ppo's selection and final
+    evaluation): episode k on seed ``first_seed + k`` and ``env.train_set``'s track k (cycling), traffic
+    drawn in its range from that seed. An empty set: ``env.track`` and ``env.other_vehicles``."""
+    tracks = env.train_set.specs()
+    if not tracks:
+        return [EpisodeSpec(first_seed + k) for k in range(episodes)]
+    low, high = env.train_set.other_vehicles_min, env.train_set.other_vehicles_max
+    return [EpisodeSpec(first_seed + k, tracks[k % len(tracks)],
+                        int(np.random.default_rng(first_seed + k).integers(low, high + 1)), "train")
+            for k in range(episodes)]
+
+
+def round_robin(specs: list[EpisodeSpec], n: int) -> list[int]:
+    """Indices of ``n`` of ``specs`` taken in turn from each set (each set's first, then each set's
+    second, ...): the PIL's share of the evaluation episodes."""
+    by_set: dict[str, list[int]] = {}
+    for i, spec in enumerate(specs):
+        by_set.setdefault(spec.set, []).append(i)
+    order = [idx for k in range(max(map(len, by_set.values()), default=0))
+             for idx in (ids[k] for ids in by_set.values() if k < len(ids))]
+    return order[:n]
 
 
 @dataclass
@@ -69,9 +141,10 @@ class StepLog:
         return episode_summary(env, info, self.rewards, self.speeds, self.offsets)
 
 
-def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool) -> Episode:
-    """Run one episode from the route's start (``env`` in evaluation mode)."""
-    obs, info = env.reset(seed=seed)
+def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool, options: dict | None = None) -> Episode:
+    """Run one episode from the route's start (``env`` in evaluation mode); ``options`` may name its road
+    and traffic (``EpisodeSpec.options``)."""
+    obs, info = env.reset(seed=seed, options=options)
     pixels, navs, means, actions = [], [], [], []
     record = StepLog()
     timings: dict[str, list[float]] = {}

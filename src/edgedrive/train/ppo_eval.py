@@ -18,7 +18,7 @@ import torch
 
 from edgedrive.core.config import Config
 from edgedrive.sim.env import DriveEnv
-from edgedrive.sim.episodes import drive_episode
+from edgedrive.sim.episodes import drive_episode, training_specs
 from edgedrive.train.agent import StateBuilder
 from edgedrive.train.ppo_setup import Agent
 from edgedrive.train.vae import MeanEncoder
@@ -39,9 +39,10 @@ FINALS_SEED_OFFSET = 3 * 10**6
 # ---- evaluation episodes -----------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sigma: float, seed: int) -> list[dict]:
-    """Episodes ``seed``, ``seed`` + 1, … in evaluation mode (always from the route's start) with
-    exploration noise ``sigma`` drawn from a generator seeded with ``seed``; per episode its reward,
-    distance, completion, mean |lane offset| and steps."""
+    """Episodes ``seed``, ``seed`` + 1, … in evaluation mode (always from the route's start) on the
+    training distribution's roads in turn (``training_specs``: never a held-out track) with exploration
+    noise ``sigma`` drawn from a generator seeded with ``seed``; per episode its reward, distance,
+    completion, mean |lane offset| and steps."""
     env = DriveEnv(cfg.env, training=False)
     builder = StateBuilder.from_config(cfg.ppo)
     rng = np.random.default_rng(seed)
@@ -52,8 +53,8 @@ def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sig
         return mean + sigma * rng.standard_normal(2).astype(np.float32), mean, {}
 
     results = []
-    for ep in range(episodes):
-        summary = drive_episode(env, policy, seed + ep, keep_frames=False).summary
+    for spec in training_specs(cfg.env, seed, episodes):
+        summary = drive_episode(env, policy, spec.seed, keep_frames=False, options=spec.options()).summary
         results.append(
             {
                 # Reward and mean |offset| are the env's own running totals (float64, summed step by step), as
