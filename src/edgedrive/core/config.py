@@ -44,6 +44,8 @@ def _require_choice(key: str, value: str, allowed: tuple[str, ...]) -> None:
         raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got {value!r}")
 
 
+DEFAULT_SET = "default"
+"""The name of the one evaluation set of a config without ``dataset.sets``."""
 TRACK_RACETRACK = "racetrack"
 TRACK_GENERATED = "generated:"
 

@@ -15,9 +15,9 @@ import numpy as np
 
 from edgedrive.core import atomic, tracking
 from edgedrive.deploy import bundle
-from edgedrive.core.config import Config, EnvConfig
+from edgedrive.core.config import DEFAULT_SET, Config, EnvConfig
 from edgedrive.edge.models import load_policy_pair
-from edgedrive.sim.episodes import DEFAULT_SET, Episode, EpisodeSpec, drive_episode, evaluation_specs, table_means
+from edgedrive.sim.episodes import Episode, EpisodeSpec, drive_episode, evaluation_specs, table_means
 from edgedrive.sim.env import DriveEnv
 from edgedrive.core.stage import StageError
 

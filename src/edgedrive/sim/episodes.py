@@ -9,10 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edgedrive.core.config import DatasetConfig, EnvConfig
+from edgedrive.core.config import DEFAULT_SET, DatasetConfig, EnvConfig
 from edgedrive.sim.env import OUTCOMES, DriveEnv
-
-DEFAULT_SET = "default"
 
 # policy(pixels, nav) -> (action, mean, timings in seconds by name)
 Policy = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, dict[str, float]]]

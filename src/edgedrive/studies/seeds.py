@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from edgedrive.core import atomic, tracking
-from edgedrive.core.config import Config, ConfigError, validate
+from edgedrive.core.config import DEFAULT_SET, Config, ConfigError, validate
 from edgedrive.core.stage import StageError
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,12 @@ def seed_row(episodes: list[dict]) -> dict[str, float]:
     }
 
 
+def set_rows(episodes: list[dict]) -> dict[str, dict[str, float]]:
+    """One seed's row per evaluation set (in the episodes' order), each from that set's episodes."""
+    names = dict.fromkeys(str(e.get("set", DEFAULT_SET)) for e in episodes)
+    return {name: seed_row([e for e in episodes if str(e.get("set", DEFAULT_SET)) == name]) for name in names}
+
+
 def across_seeds(rows: dict[int, dict[str, float]]) -> dict[str, dict[str, float]]:
     """Mean and sample standard deviation (ddof 1; NaN for a single seed) of every column over seeds."""
     out: dict[str, dict[str, float]] = {}
@@ -119,7 +125,7 @@ def across_seeds(rows: dict[int, dict[str, float]]) -> dict[str, dict[str, float
     return out
 
 
-def markdown_table(rows: dict[int, dict[str, float]], summary: dict[str, dict[str, float]]) -> str:
+def _table_lines(rows: dict[int, dict[str, float]], summary: dict[str, dict[str, float]]) -> list[str]:
     seeds = sorted(rows)
     head = "| | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std |"
     lines = [head, "|---" * (len(seeds) + 2) + "|"]
@@ -130,12 +136,23 @@ def markdown_table(rows: dict[int, dict[str, float]], summary: dict[str, dict[st
         spread_fmt = "{:.5f}" if key == "int8_rmse" else "{:.4f}" if key == "distance_ratio" else "{:.2f}"
         spread = f"{spread_fmt.format(m['mean'])} ± {spread_fmt.format(m['std'])}"
         lines.append(f"| {LABELS[key]} | " + " | ".join(cells) + f" | {spread} |")
+    return lines
+
+
+def markdown_table(rows: dict[int, dict[str, float]], summary: dict[str, dict[str, float]],
+                   sets: dict[str, dict[int, dict[str, float]]] | None = None) -> str:
+    """Every seed side by side over all evaluation episodes, then (with ``sets``) the driving figures
+    of each evaluation set on its own."""
+    lines = _table_lines(rows, summary)
     first = next(iter(rows.values()))
     n = int(first["episodes"])
     lines.append("")
     lines.append(f"Each seed: {n} evaluation episodes on the host (fp32, σ 0.2); counts are out of {n}.")
     if "gates" in first:
         lines.append(f"INT8 on the edge: RMSE over those episodes' frames; gates passed out of {int(first['gates'])}.")
+    for name, by_seed in (sets or {}).items():
+        m = int(next(iter(by_seed.values()))["episodes"])
+        lines += ["", f"### Set `{name}`: {m} episodes per seed", "", *_table_lines(by_seed, across_seeds(by_seed))]
     return "\n".join(lines) + "\n"
 
 
@@ -188,6 +205,20 @@ def read_rows(cfg: Config) -> dict[int, dict[str, float]]:
     return rows
 
 
+def read_set_rows(cfg: Config) -> dict[str, dict[int, dict[str, float]]]:
+    """Per evaluation set, every seed's driving row (from each seed's generate_dataset metrics)."""
+    dirs = {cfg.ppo.seed: (Path(cfg.paths.metrics), "")}
+    dirs.update({s: (seed_dir(cfg, s) / "metrics", f"_seed@{s}") for s in cfg.seeds.extra})
+    out: dict[str, dict[int, dict[str, float]]] = {}
+    for seed, (metrics, suffix) in dirs.items():
+        episodes = _metrics(metrics / "generate_dataset.json", seed, "generate_dataset" + suffix)["episodes"]
+        for name, row in set_rows(episodes).items():
+            out.setdefault(name, {})[seed] = row
+    if any(len(by_seed) != len(dirs) for by_seed in out.values()):
+        raise StageError("the seeds were evaluated on different evaluation sets: re-run them")
+    return out
+
+
 def read_curves(cfg: Config) -> dict[str, list[dict]]:
     """Every seed's per-iteration rows (train_ppo's CSV), empty and NaN cells left out."""
     from edgedrive.train.ppo_report import CSV_COLUMNS
@@ -213,18 +244,25 @@ def seeds_table_stage(cfg: Config) -> None:
 
     rows = read_rows(cfg)
     summary = across_seeds(rows)
-    table = markdown_table(rows, summary)
+    sets = read_set_rows(cfg)
+    table = markdown_table(rows, summary, sets)
     with tracking.stage_run("seeds_table", cfg):
         import mlflow
 
         metrics_path = Path(cfg.paths.metrics) / "seeds.json"
         report = Path(cfg.paths.reports) / "seeds.md"
         curves = Path(cfg.paths.reports) / "seeds_learning_curves.png"
-        atomic.write_json(metrics_path, {"seeds": {str(s): r for s, r in sorted(rows.items())}, "across_seeds": summary})
+        atomic.write_json(metrics_path, {
+            "seeds": {str(s): r for s, r in sorted(rows.items())}, "across_seeds": summary,
+            "sets": {name: {"seeds": {str(s): r for s, r in sorted(by_seed.items())}, "across_seeds": across_seeds(by_seed)}
+                     for name, by_seed in sets.items()},
+        })
         atomic.write_text(report, table)
         plot_curves(read_curves(cfg), curves)
         mlflow.log_metrics({f"seeds/{k}_{stat}": v for k, m in summary.items() for stat, v in m.items() if math.isfinite(v)})
         mlflow.log_metrics({f"seed{s}/{k}": v for s, r in rows.items() for k, v in r.items()})
+        mlflow.log_metrics({f"seeds/{name}/{k}_{stat}": v for name, by_seed in sets.items()
+                            for k, m in across_seeds(by_seed).items() for stat, v in m.items() if math.isfinite(v)})
         for artifact in (metrics_path, report, curves):
             mlflow.log_artifact(str(artifact))
     print(table)
