@@ -164,20 +164,35 @@ def inference(root: Path) -> str:
 
 
 def host_table(root: Path) -> str:
+    """Table 5.6 against the thesis, one column per evaluation set (the training loop, tracks never
+    trained on, dense traffic: ``dataset.sets``)."""
     g = _json(root, "metrics/generate_dataset.json")
-    m = g["mean"]
     n = len(g["episodes"])
+    sets = g.get("sets") or {"all": {"episodes": n, "mean": g["mean"], "completed": g["completed"],
+                                     "collisions": g["collisions"], "tracks": []}}
+
+    def row(label: str, thesis: str, cell) -> str:
+        return f"| {label} | {thesis} | " + " | ".join(cell(v) for v in sets.values()) + " |"
+
+    def tracks(v: dict) -> str:
+        t = v.get("tracks") or []
+        return "–" if not t else t[0] if len(t) == 1 else f"{len(t)} tracks"
+
     lines = [
         f"**Table 5.6: fp32 agent, {n} evaluation episodes, σ = 0.2 (host)** (`metrics/generate_dataset.json`)",
         "",
-        "| | thesis (GPU) | ours (host CPU) |",
-        "|---|---|---|",
-        f"| distance | {THESIS['host']['distance']} | {m['distance_m']:.1f} m avg, {g['completed']} of {n} reached the end |",
-        f"| collisions | – | {g['collisions']} |",
-        f"| reward | {THESIS['host']['reward']} | {m['reward']:.1f} (per 0.2 s step in [0, 1]: not the thesis's scale) |",
-        f"| latency per action | {THESIS['host']['latency']} | {m['inference_ms']:.2f} ms (encoder + actor, onnxruntime fp32) |",
-        f"| speed | {THESIS['host']['speed']} | {m['speed_kmh']:.1f} km/h |",
-        f"| mean lane offset | – | {m['mean_abs_offset_m']:.3f} m |",
+        "| | thesis (GPU) | " + " | ".join(f"ours: {name} (host CPU)" for name in sets) + " |",
+        "|---|---|" + "---|" * len(sets),
+        row("roads", "its town route", lambda v: f"{tracks(v)}, {v['episodes']} episodes"),
+        row("distance", THESIS["host"]["distance"],
+            lambda v: f"{v['mean']['distance_m']:.1f} m avg, {v['completed']} of {v['episodes']} reached the end"),
+        row("collisions", "–", lambda v: str(v["collisions"])),
+        row("reward", THESIS["host"]["reward"], lambda v: f"{v['mean']['reward']:.1f}"),
+        row("latency per action", THESIS["host"]["latency"], lambda v: f"{v['mean']['inference_ms']:.2f} ms"),
+        row("speed", THESIS["host"]["speed"], lambda v: f"{v['mean']['speed_kmh']:.1f} km/h"),
+        row("mean lane offset", "–", lambda v: f"{v['mean']['mean_abs_offset_m']:.3f} m"),
+        "",
+        "Reward: per 0.2 s step in [0, 1], not the thesis's scale. Latency: encoder + actor, onnxruntime fp32.",
     ]
     return "\n".join(lines)
 
