@@ -60,3 +60,12 @@ def test_tampered_shard_is_named(collected, tmp_path):
     victim.unlink()
     with pytest.raises(shards.ShardError, match="missing.*shard-00001.npz"):
         shards.load_frames(copy)
+
+
+def test_every_road_of_the_training_set_is_driven(collected):
+    cfg, out, stats = collected
+    manifest = json.loads((out / shards.MANIFEST).read_text())
+    # the smoke training set: two generated tracks; 600 frames of episodes that end early
+    assert set(stats["frames_per_road"]) == set(cfg.env.train_set.specs()) == {"generated:1000", "generated:1001"}
+    assert sum(stats["frames_per_road"].values()) == 600 and stats["roads"] == 2
+    assert manifest["stats"]["frames_per_road"] == stats["frames_per_road"]

@@ -6,6 +6,8 @@ defaults:
 experiment_name: smoke
 env:
   max_steps: 200
+  # training on two generated tracks (not the loop): the distribution path, small
+  train_set: {tracks: [], generated: 2, generated_seed: 1000, other_vehicles_min: 0, other_vehicles_max: 3}
 collect:
   frames: 300
   shard_size: 100

@@ -8,6 +8,9 @@
                                                with a key, signed (manifest.mac)
   sign-bundle DIR --key-file K [--out FILE]    the manifest.mac an edge node holding the key requires
   versions                                     every registered version side by side
+  drive --track SPEC [--track SPEC...] [--other-vehicles N] [--episodes K] [--bundle DIR]
+                                               a trained bundle on roads and traffic of your choosing
+                                               (see edgedrive.evaluate.drive)
   ci-gate [--remote R] [--out DIR] [--summary F] [--push] [DVC REPRO ARGS...]
                                                CI's gate of the real candidate: dvc pull, dvc repro, the
                                                gate table (see edgedrive.team.ci_gate)
@@ -30,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     comp.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=smoke ppo.lr=3e-4")
     comp.add_argument("--out", default="params.yaml")
     sub.add_parser("bench", help="throughput benchmark", add_help=False)
+    sub.add_parser("drive", help="a trained bundle on tracks and traffic of your choosing", add_help=False)
     sub.add_parser("ci-gate", help="CI's gate of the real candidate: dvc pull, dvc repro, the gate table", add_help=False)
     uri_help = "default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml"
     prom = sub.add_parser("promote", help="set alias champion on a model version whose recomputed verdict passes")
@@ -55,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         from edgedrive.bench.training import main as bench_main
 
         return bench_main(argv[1:])
+    if argv[:1] == ["drive"]:
+        from edgedrive.evaluate.drive import main as drive_main
+
+        return drive_main(argv[1:])
     if argv[:1] == ["ci-gate"]:
         from edgedrive.team.ci_gate import main as ci_gate_main
 

@@ -335,11 +335,14 @@ def bundle_bytes(directory: Path) -> int:
 
 def driven_frames(cfg: Config, fp32: Path, first_seed: int, episodes: int, count: int) -> tuple[np.ndarray, np.ndarray]:
     """``count`` frames (evenly spaced) and their nav features from ``episodes`` episodes the fp32 bundle
-    drives from seed ``first_seed`` on (σ = ``dataset.sigma``): what the policy sees when it drives."""
+    drives from seed ``first_seed`` on (σ = ``dataset.sigma``), on the training set's roads in turn
+    (``training_specs``: never an evaluation set's held-out road): what the policy sees when it drives."""
     from edgedrive.deploy.dataset import bundle_episodes
+    from edgedrive.sim.episodes import training_specs
 
     pixels, nav = [], []
-    for _, episode in bundle_episodes(cfg.env, fp32, cfg.dataset.sigma, first_seed, episodes, keep_frames=True):
+    specs = training_specs(cfg.env, first_seed, episodes)
+    for _, episode in bundle_episodes(cfg.env, fp32, cfg.dataset.sigma, first_seed, specs, keep_frames=True):
         pixels.append(episode.arrays["pixels"])
         nav.append(episode.arrays["nav"])
     frames, navs = np.concatenate(pixels), np.concatenate(nav)

@@ -32,10 +32,12 @@ def collect_frames(cfg: Config, out_dir: Path, progress: bool = True) -> dict:
     frames = np.empty((c.shard_size, cfg.env.image.height, cfg.env.image.width, 3), np.uint8)
     navs = np.empty((c.shard_size, 5), np.float32)
     outcomes: Counter[str] = Counter()
+    road_frames: Counter[str] = Counter()  # frames per road: every road of env.train_set should be seen
     filled = 0
     start = time.perf_counter()
     for _ in progress_of(range(c.frames), "collect", "frame", enabled=progress):
         frames[filled], navs[filled] = obs["pixels"], obs["nav"]
+        road_frames[env.sim.track] += 1
         filled += 1
         if filled == c.shard_size:
             entries.append(shards.write_shard(out_dir, len(entries), frames, navs))
@@ -55,6 +57,8 @@ def collect_frames(cfg: Config, out_dir: Path, progress: bool = True) -> dict:
         "seconds": round(seconds, 3),
         "steps_per_s": round(c.frames / seconds, 1),
         **{f"outcome_{k}": int(v) for k, v in sorted(outcomes.items())},
+        "roads": len(road_frames),
+        "frames_per_road": dict(sorted(road_frames.items())),
     }
     # The manifest is part of the frames' DVC hash: the run's timing stays out of it (it is in the metrics).
     content = {k: v for k, v in stats.items() if k not in ("seconds", "steps_per_s")}
@@ -73,7 +77,7 @@ def collect_stage(cfg: Config) -> None:
 
         with atomic.directory(cfg.paths.frames) as tmp:
             stats = collect_frames(cfg, tmp)
-            mlflow.log_metrics({k: float(v) for k, v in stats.items()})
+            mlflow.log_metrics({k: float(v) for k, v in stats.items() if isinstance(v, (int, float))})
             mlflow.log_artifact(str(tmp / shards.MANIFEST))
         atomic.write_json(Path(cfg.paths.metrics) / "collect.json", stats)
         log.info("collected %d frames in %d shards (%.0f steps/s)", stats["frames"], stats["shards"], stats["steps_per_s"])
