@@ -107,6 +107,40 @@ def test_repro_writes_every_declared_output(smoke_repo):
     assert ppo["selected_reward"] == pytest.approx(float(kept["reward"]), rel=1e-5)
 
 
+def test_every_evaluation_set_is_driven_and_the_pil_repeats_episodes_of_each(smoke_built):
+    """generate_dataset drives dataset.episodes per set (the loop, held-out generated tracks, dense
+    traffic), the sets interleaved, and records each episode's road; the PIL drives the first pil.episodes
+    of them (so every set) with the same seed, road and traffic, and its ratio compares those episodes."""
+    from edgedrive.core.config import load
+
+    cfg = load(smoke_built / "params.yaml")
+    host = json.loads((smoke_built / "metrics/generate_dataset.json").read_text())
+    n = cfg.dataset.episodes
+    assert list(host["sets"]) == ["loop", "heldout", "dense"]
+    assert [r["set"] for r in host["episodes"]] == ["loop", "heldout", "dense"] * n
+    assert [r["seed"] for r in host["episodes"]] == [cfg.dataset.seed + k for k in range(n) for _ in range(3)]
+    held = [r for r in host["episodes"] if r["set"] == "heldout"]
+    assert [r["track"] for r in held] == [f"generated:{900000 + k}" for k in range(n)]
+    assert not {r["track"] for r in held} & set(cfg.env.train_set.specs())  # never trained on
+    assert {r["other_vehicles"] for r in host["episodes"] if r["set"] == "dense"} == {6}
+    for name, summary in host["sets"].items():
+        mine = [r for r in host["episodes"] if r["set"] == name]
+        assert summary["episodes"] == n and summary["completed"] == sum(r["completed"] for r in mine)
+        assert summary["mean"]["distance_m"] == pytest.approx(sum(r["distance_m"] for r in mine) / n)
+    index = json.loads((smoke_built / "data/eval/episodes.json").read_text())
+    assert [(e["set"], e["track"], e["seed"]) for e in index["episodes"]] == [
+        (r["set"], r["track"], r["seed"]) for r in host["episodes"]]
+    pil = json.loads((smoke_built / "metrics/pil.json").read_text())
+    assert [r["set"] for r in pil["episodes"]] == ["loop", "heldout", "dense"][: cfg.pil.episodes]
+    repeated = host["episodes"][: cfg.pil.episodes]
+    assert [(r["track"], r["seed"], r["other_vehicles"]) for r in pil["episodes"]] == [
+        (h["track"], h["seed"], h["other_vehicles"]) for h in repeated]
+    host_mean = sum(h["distance_m"] for h in repeated) / len(repeated)
+    assert pil["host_baseline"]["distance_m"] == pytest.approx(host_mean)
+    results = (smoke_built / "reports/results.md").read_text()
+    assert "ours: loop (host CPU) | ours: heldout (host CPU) | ours: dense (host CPU)" in results
+
+
 def test_mlflow_has_one_run_per_stage_with_params_metrics_artifacts(smoke_repo):
     import mlflow
 

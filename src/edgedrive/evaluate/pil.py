@@ -185,7 +185,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
     """Start the edge node, drive the closed-loop episodes, return the report (raises StageError when
     the edge node fails; nothing is written then). ``stall=(after_s, seconds)`` freezes the edge process
     that long into every episode (the stall trial)."""
-    from edgedrive.sim.episodes import EpisodeAborted, EpisodeSpec, drive_episode, round_robin, table_means
+    from edgedrive.sim.episodes import EpisodeAborted, EpisodeSpec, drive_episode, table_means
     from edgedrive.sim.env import DriveEnv
 
     p = cfg.pil
@@ -193,22 +193,20 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
     host_path = Path(cfg.paths.metrics) / "generate_dataset.json"
     if not host_path.is_file():
         raise FileNotFoundError(f"host baseline not found: {host_path} (run the generate_dataset stage)")
-    # pil.episodes of the host's evaluation episodes, taken in turn from each evaluation set; each is
-    # driven again with the same seed, road and traffic, and the ratios compare the same episodes
-    all_rows = json.loads(host_path.read_text())["episodes"]
-    specs = [EpisodeSpec.from_record(r) if "seed" in r else EpisodeSpec(cfg.dataset.seed + i) for i, r in enumerate(all_rows)]
-    chosen = round_robin(specs, p.episodes)
-    if len(chosen) < p.episodes:
-        raise StageError(f"pil.episodes is {p.episodes} but {host_path} has {len(chosen)} episodes: run generate_dataset again")
-    host_rows = [all_rows[i] for i in chosen]
+    # the host's first pil.episodes evaluation episodes (the sets interleaved: evaluation_specs), each
+    # driven again with the same seed, road and traffic and the same place in the sampling noise's stream,
+    # so the ratios compare the same episodes
+    host_rows = json.loads(host_path.read_text())["episodes"][: p.episodes]
+    if len(host_rows) < p.episodes:
+        raise StageError(f"pil.episodes is {p.episodes} but {host_path} has {len(host_rows)} episodes: run generate_dataset again")
+    specs = [EpisodeSpec.from_record(r) if "seed" in r else EpisodeSpec(cfg.dataset.seed + i) for i, r in enumerate(host_rows)]
     host = table_means(host_rows, ["distance_m", "reward"])
     env = DriveEnv(cfg.env, training=False)
     rows: list[dict] = []
     timings: dict[str, list[np.ndarray]] = {}
     with EdgeNode(cfg.edge, bundle_dir, p.sigma, p.seed, p.deterministic) as node:
         with client_for(node, cfg.edge) as client:
-            for ep, index in enumerate(chosen):
-                spec = specs[index]
+            for ep, spec in enumerate(specs):
                 seed = spec.seed
                 timer = threading.Timer(stall[0], node.stall, (stall[1],)) if stall else None
                 try:
@@ -220,7 +218,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
                         episode = drive_realtime(env, client, p.realtime_hz, seed=seed, options=spec.options(),
                                                  safe_after_s=p.safe_after_ms / 1e3, abort_after_s=p.abort_after_s)
                 except EdgeLost as exc:
-                    rows.append({"episode": ep, "dataset_episode": index, **spec.record(), **exc.summary})
+                    rows.append({"episode": ep, **spec.record(), **exc.summary})
                     raise PilFailed(ep, exc.steps, f"{exc} ({_process_state(node)})", "edge_lost", rows) from None
                 except (EpisodeAborted, EdgeDead) as exc:
                     reason = exc.reason if isinstance(exc, EpisodeAborted) else str(exc)
@@ -229,7 +227,7 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
                 finally:
                     if timer is not None:
                         timer.cancel()
-                rows.append({"episode": ep, "dataset_episode": index, **spec.record(), **episode.summary})
+                rows.append({"episode": ep, **spec.record(), **episode.summary})
                 for key, values in episode.arrays.items():
                     if key.endswith("_s"):
                         timings.setdefault(key[:-2], []).append(values)

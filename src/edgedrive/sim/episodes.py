@@ -54,16 +54,21 @@ class EpisodeSpec:
 
 
 def evaluation_specs(dataset: DatasetConfig, env: EnvConfig) -> list[EpisodeSpec]:
-    """The evaluation episodes, set after set: ``dataset.episodes`` per set, episode k on seed
-    ``dataset.seed + k`` and the set's track k (cycling through them), with a traffic count drawn in the
-    set's range from a generator seeded by that seed. No sets: ``env.track`` and ``env.other_vehicles``."""
+    """The evaluation episodes, the sets interleaved (each set's episode 0, then each set's episode 1,
+    ...): ``dataset.episodes`` per set, episode k on seed ``dataset.seed + k`` and the set's track k
+    (cycling through them), with a traffic count drawn in the set's range from a generator seeded by that
+    seed. No sets: ``env.track`` and ``env.other_vehicles``.
+
+    Interleaved, because the sampling noise of an evaluation is one stream across its episodes (the
+    host's generator and the edge node's are each seeded once): the PIL's first ``pil.episodes``
+    episodes then are the dataset's first, with the same noise, and still cover every set."""
     if not dataset.sets:
         return [EpisodeSpec(dataset.seed + k, env.track, env.other_vehicles) for k in range(dataset.episodes)]
     specs = []
-    for name, track_set in dataset.sets.items():
-        tracks = track_set.specs()
-        for k in range(dataset.episodes):
-            seed = dataset.seed + k
+    for k in range(dataset.episodes):
+        seed = dataset.seed + k
+        for name, track_set in dataset.sets.items():
+            tracks = track_set.specs()
             low, high = track_set.other_vehicles_min, track_set.other_vehicles_max
             traffic = low if low == high else int(np.random.default_rng(seed).integers(low, high + 1))
             specs.append(EpisodeSpec(seed, tracks[k % len(tracks)], traffic, name))
@@ -81,17 +86,6 @@ def training_specs(env: EnvConfig, first_seed: int, episodes: int) -> list[Episo
     return [EpisodeSpec(first_seed + k, tracks[k % len(tracks)],
                         int(np.random.default_rng(first_seed + k).integers(low, high + 1)), "train")
             for k in range(episodes)]
-
-
-def round_robin(specs: list[EpisodeSpec], n: int) -> list[int]:
-    """Indices of ``n`` of ``specs`` taken in turn from each set (each set's first, then each set's
-    second, ...): the PIL's share of the evaluation episodes."""
-    by_set: dict[str, list[int]] = {}
-    for i, spec in enumerate(specs):
-        by_set.setdefault(spec.set, []).append(i)
-    order = [idx for k in range(max(map(len, by_set.values()), default=0))
-             for idx in (ids[k] for ids in by_set.values() if k < len(ids))]
-    return order[:n]
 
 
 @dataclass
