@@ -13,7 +13,7 @@ import yaml
 
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import ConfigError, from_dict
-from edgedrive.studies.seeds import across_seeds, markdown_table, seed_config, seed_row
+from edgedrive.studies.seeds import across_seeds, markdown_table, seed_config, seed_row, set_rows
 
 from conftest import _dvc, _run
 
@@ -46,6 +46,21 @@ def test_markdown_table_has_a_column_per_seed_and_the_spread() -> None:
     assert "| | seed 0 | seed 2 | mean ± std |" in table
     assert "| distance (m) | 500.00 | 300.00 | 400.00 ± 141.42 |" in table
     assert "| route completed | 1 | 0 | 0.50 ± 0.71 |" in table
+
+
+def test_each_evaluation_set_gets_its_own_rows_and_table() -> None:
+    episodes = [_ep(500, 200, 1, 0, 24, 0.2) | {"set": "loop"}, _ep(100, 10, 0, 1, 20, 0.9) | {"set": "heldout"},
+                _ep(300, 100, 0, 0, 22, 0.4) | {"set": "loop"}, _ep(200, 50, 0, 0, 21, 0.7) | {"set": "heldout"}]
+    rows = set_rows(episodes)
+    assert list(rows) == ["loop", "heldout"]
+    assert rows["loop"] == seed_row([episodes[0], episodes[2]])
+    assert rows["heldout"]["collisions"] == 1.0 and rows["heldout"]["distance_m"] == 150.0
+    assert list(set_rows([_ep(1, 1, 0, 0, 1, 1)])) == ["default"]  # a dataset without sets
+    overall = {0: seed_row(episodes), 1: seed_row(episodes)}
+    by_set = {name: {0: row, 1: row} for name, row in rows.items()}
+    table = markdown_table(overall, across_seeds(overall), by_set)
+    assert "### Set `heldout`: 2 episodes per seed" in table
+    assert "| distance (m) | 150.00 | 150.00 | 150.00 ± 0.00 |" in table.split("### Set `heldout`")[1]
 
 
 def test_seed_config_moves_every_written_path_under_the_seed() -> None:
