@@ -116,7 +116,7 @@ def test_every_evaluation_set_is_driven_and_the_pil_repeats_episodes_of_each(smo
     cfg = load(smoke_built / "params.yaml")
     host = json.loads((smoke_built / "metrics/generate_dataset.json").read_text())
     n = cfg.dataset.episodes
-    assert list(host["sets"]) == ["loop", "heldout", "dense"]
+    assert sorted(host["sets"]) == ["dense", "heldout", "loop"]
     assert [r["set"] for r in host["episodes"]] == ["loop", "heldout", "dense"] * n
     assert [r["seed"] for r in host["episodes"]] == [cfg.dataset.seed + k for k in range(n) for _ in range(3)]
     held = [r for r in host["episodes"] if r["set"] == "heldout"]

@@ -170,6 +170,8 @@ def host_table(root: Path) -> str:
     n = len(g["episodes"])
     sets = g.get("sets") or {"all": {"episodes": n, "mean": g["mean"], "completed": g["completed"],
                                      "collisions": g["collisions"], "tracks": []}}
+    order = dict.fromkeys(str(r.get("set")) for r in g["episodes"])  # the config's order (JSON keys are sorted)
+    sets = {name: sets[name] for name in order if name in sets} or sets
 
     def row(label: str, thesis: str, cell) -> str:
         return f"| {label} | {thesis} | " + " | ".join(cell(v) for v in sets.values()) + " |"
