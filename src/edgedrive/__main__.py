@@ -11,6 +11,7 @@
   drive --track SPEC [--track SPEC...] [--other-vehicles N] [--episodes K] [--bundle DIR]
                                                a trained bundle on roads and traffic of your choosing
                                                (see edgedrive.evaluate.drive)
+  tracks [SPEC...] --out PNG                    draw roads (default: the config's training and evaluation sets)
   ci-gate [--remote R] [--out DIR] [--summary F] [--push] [DVC REPRO ARGS...]
                                                CI's gate of the real candidate: dvc pull, dvc repro, the
                                                gate table (see edgedrive.team.ci_gate)
@@ -34,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     comp.add_argument("--out", default="params.yaml")
     sub.add_parser("bench", help="throughput benchmark", add_help=False)
     sub.add_parser("drive", help="a trained bundle on tracks and traffic of your choosing", add_help=False)
+    sub.add_parser("tracks", help="draw roads to a PNG", add_help=False)
     sub.add_parser("ci-gate", help="CI's gate of the real candidate: dvc pull, dvc repro, the gate table", add_help=False)
     uri_help = "default: MLFLOW_TRACKING_URI, else tracking.tracking_uri of params.yaml"
     prom = sub.add_parser("promote", help="set alias champion on a model version whose recomputed verdict passes")
@@ -63,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         from edgedrive.evaluate.drive import main as drive_main
 
         return drive_main(argv[1:])
+    if argv[:1] == ["tracks"]:
+        from edgedrive.sim.track_plot import main as tracks_main
+
+        return tracks_main(argv[1:])
     if argv[:1] == ["ci-gate"]:
         from edgedrive.team.ci_gate import main as ci_gate_main
 

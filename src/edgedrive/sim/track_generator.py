@@ -1,12 +1,13 @@
 """Random valid tracks from a seed: a loop of straights and curves within ``env.generator``'s ranges.
 
-A track is straight 0, curve 0, straight 1, curve 1, ... , curve n-1. The curves' turns are drawn first
-(some right, the left ones then share 360 degrees plus the right ones' turns, so the loop turns once
-around), and with them every straight's heading. The end point is linear in the straights' lengths, so
+A track is straight 0, curve 0, straight 1, curve 1, ... , curve n-1. How many curves and which turn right
+are drawn first; then, draw after draw, the curves' turns (the left ones share 360 degrees plus the
+right ones' turns, so the loop turns once around), and with them every straight's heading. The end point is linear in the straights' lengths, so
 after drawing all lengths the nearest lengths within the straight range that close the loop exactly
 are solved for (least squares under two linear constraints and the range's bounds). A draw that cannot
-be closed within the range, or whose road crosses or comes too close to itself, is thrown away and the next one drawn from the same generator: the result is a
-function of the seed and the ranges alone.
+be closed within the range, or whose road crosses or comes too close to itself, is thrown away and the
+next one drawn from the same generator (after ``DRAWS_PER_STRUCTURE`` failures, a new structure too):
+the result is a function of the seed and the ranges alone.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import numpy as np
 from edgedrive.core.config import TrackGeneratorConfig
 from edgedrive.sim.track_geometry import Arc, Segment, Straight, TrackDescription, TrackError, check, lay_out
 
-MAX_DRAWS = 2000
+MAX_STRUCTURES = 20
+DRAWS_PER_STRUCTURE = 200
+"""A structure (curve count, which turn right) that no geometry closes in this many draws is drawn anew."""
 
 
 def _close(lengths: np.ndarray, directions: np.ndarray, gap: np.ndarray, low: float, high: float) -> np.ndarray | None:
@@ -46,10 +49,20 @@ def _close(lengths: np.ndarray, directions: np.ndarray, gap: np.ndarray, low: fl
     return None
 
 
-def _draw(rng: np.random.Generator, g: TrackGeneratorConfig) -> TrackDescription | None:
+def _structure(rng: np.random.Generator, g: TrackGeneratorConfig) -> tuple[int, set[int]]:
+    """How many curves, and which of them turn right: drawn once per track, so that the share of tracks
+    with right curves is what the ranges say, not what survives the geometry's rejections (a loop with
+    right curves is rejected more often). At most as many right curves as leave the left ones able to
+    turn 360 degrees plus the right ones' smallest turns within ``curve_max_deg``."""
     n = int(rng.integers(g.curves_min, g.curves_max + 1))
-    n_right = int(rng.integers(0, min(g.right_curves_max, n - 2) + 1))
-    right = set(rng.choice(n, size=n_right, replace=False).tolist()) if n_right else set()
+    feasible = [r for r in range(min(g.right_curves_max, n - 2) + 1)
+                if (n - r) * g.curve_max_deg >= 360.0 + r * g.curve_min_deg]
+    n_right = int(rng.choice(feasible)) if feasible else 0
+    return n, set(rng.choice(n, size=n_right, replace=False).tolist()) if n_right else set()
+
+
+def _draw(rng: np.random.Generator, g: TrackGeneratorConfig, n: int, right: set[int]) -> TrackDescription | None:
+    n_right = len(right)
     right_angles = rng.uniform(g.curve_min_deg, g.curve_max_deg, size=n_right)
     # the left curves turn 360 degrees plus what the right ones took back, each at least curve_min_deg
     n_left = n - n_right
@@ -79,18 +92,21 @@ def _draw(rng: np.random.Generator, g: TrackGeneratorConfig) -> TrackDescription
 
 def generate(seed: int, g: TrackGeneratorConfig) -> TrackDescription:
     """The track of ``seed`` (named ``generated:SEED``): checked to close and not to cross itself.
-    TrackError if no valid track turned up in ``MAX_DRAWS`` draws (ranges too tight to close a loop)."""
+    TrackError if no valid track turned up (ranges too tight to close a loop)."""
     rng = np.random.default_rng(seed)
-    for _ in range(MAX_DRAWS):
-        desc = _draw(rng, g)
-        if desc is None:
-            continue
-        desc = TrackDescription(desc.segments, desc.lane_width_m, desc.lanes, f"generated:{seed}")
-        try:
-            check(desc)
-        except TrackError:
-            continue
-        return desc
+    for _ in range(MAX_STRUCTURES):
+        n, right = _structure(rng, g)
+        for _ in range(DRAWS_PER_STRUCTURE):
+            desc = _draw(rng, g, n, right)
+            if desc is None:
+                continue
+            desc = TrackDescription(desc.segments, desc.lane_width_m, desc.lanes, f"generated:{seed}")
+            try:
+                check(desc)
+            except TrackError:
+                continue
+            return desc
     raise TrackError(
-        f"no valid track for seed {seed} in {MAX_DRAWS} draws: widen env.generator's straight or curve ranges"
+        f"no valid track for seed {seed} in {MAX_STRUCTURES} x {DRAWS_PER_STRUCTURE} draws: widen env.generator's "
+        "straight or curve ranges"
     )
