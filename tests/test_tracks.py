@@ -251,3 +251,17 @@ def test_training_draws_a_road_and_traffic_per_fresh_episode_and_a_resumed_one_k
     assert env.sim.track == "racetrack"
     env.reset(seed=11, options={"track": "generated:101", "other_vehicles": 2})
     assert (env.sim.track, len(env.sim.road.vehicles)) == ("generated:101", 3)
+
+
+def test_the_tracks_command_draws_the_given_roads_and_names_a_bad_one(tmp_path: Path, capsys) -> None:
+    from edgedrive.sim import track_plot
+
+    path = tmp_path / "rectangle.yaml"
+    path.write_text(yaml.safe_dump(rounded_rectangle().to_mapping()))
+    out = tmp_path / "roads.png"
+    assert track_plot.main([str(path), "generated:3", "racetrack", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "3 tracks" in capsys.readouterr().out
+    assert track_plot.main(["generated:x", "--out", str(out)]) == 2
+    assert "spec 0 must be racetrack, generated:SEED" in capsys.readouterr().err
+    assert track_plot.main([str(tmp_path / "none.yaml"), "--out", str(out)]) == 2
+    assert "track description not found" in capsys.readouterr().err
