@@ -2,12 +2,12 @@
 
 A track is straight 0, curve 0, straight 1, curve 1, ... , curve n-1. How many curves and which turn right
 are drawn first; then, draw after draw, the curves' turns (the left ones share 360 degrees plus the
-right ones' turns, so the loop turns once around), and with them every straight's heading. The end point is linear in the straights' lengths, so
-after drawing all lengths the nearest lengths within the straight range that close the loop exactly
-are solved for (least squares under two linear constraints and the range's bounds). A draw that cannot
-be closed within the range, or whose road crosses or comes too close to itself, is thrown away and the
-next one drawn from the same generator (after ``DRAWS_PER_STRUCTURE`` failures, a new structure too):
-the result is a function of the seed and the ranges alone.
+right ones' turns, so the loop turns once around), and with them every straight's heading. The end point
+is linear in the straights' lengths, so after drawing all lengths the nearest lengths within the straight
+range that close the loop exactly are solved for (least squares under two linear constraints and the
+range's bounds). A draw that cannot be closed within the range, or whose road crosses or comes too close
+to itself, is thrown away and the next one drawn from the same generator (after ``DRAWS_PER_STRUCTURE``
+failures, a new structure too): the result is a function of the seed and the ranges alone.
 """
 
 from __future__ import annotations
@@ -76,18 +76,20 @@ def _draw(rng: np.random.Generator, g: TrackGeneratorConfig, n: int, right: set[
     arcs = [Arc(float(radii[i]), next(rights), "right") if i in right else Arc(float(radii[i]), next(lefts), "left")
             for i in range(n)]
     # where the loop ends with the drawn lengths; the straights' headings do not depend on their lengths
-    segments: list[Segment] = []
-    for k, arc in enumerate(arcs):
-        segments.extend([Straight(float(lengths[k])), arc])
-    placed = lay_out(segments)
+    placed = lay_out(_alternate(lengths, arcs))
     directions = np.array([[math.cos(seg.heading), math.sin(seg.heading)] for seg in placed[::2]])
     closed = _close(lengths, directions, np.array(placed[-1].end), g.straight_min_m, g.straight_max_m)
     if closed is None:
         return None
-    segments = []
-    for k, arc in enumerate(arcs):
-        segments.extend([Straight(float(closed[k])), arc])
-    return TrackDescription(tuple(segments), g.lane_width_m, g.lanes)
+    return TrackDescription(tuple(_alternate(closed, arcs)), g.lane_width_m, g.lanes)
+
+
+def _alternate(lengths: np.ndarray, arcs: list[Arc]) -> list[Segment]:
+    """Straight 0, arc 0, straight 1, arc 1, ...: the track's segments in driving order."""
+    segments: list[Segment] = []
+    for length, arc in zip(lengths.tolist(), arcs):
+        segments.extend([Straight(float(length)), arc])
+    return segments
 
 
 def generate(seed: int, g: TrackGeneratorConfig) -> TrackDescription:
