@@ -16,6 +16,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 from edgedrive.core.config import TRACK_RACETRACK, EnvConfig
 from edgedrive.sim import tracks
+from edgedrive.sim.lane_locator import LocatedRoadNetwork
 from edgedrive.sim.route import Route
 
 KMH_PER_MS = 3.6
@@ -85,9 +86,9 @@ class RacetrackSim(ConnectedLaneRacetrackEnv):
         if track not in self._roads:
             if track == TRACK_RACETRACK:
                 super()._make_road()
-                net = self.road.network
+                net = self.road.network = LocatedRoadNetwork.of(self.road.network)
             else:
-                net = tracks.network(track, self.env_cfg.generator)
+                net = LocatedRoadNetwork.of(tracks.network(track, self.env_cfg.generator))
             lanes = len(next(iter(next(iter(net.graph.values())).values())))
             if not 0 <= self.env_cfg.route_lane < lanes:
                 raise ValueError(f"env.route_lane is {self.env_cfg.route_lane} but track {track} has {lanes} lane(s)")
