@@ -114,6 +114,7 @@ ppo:
   - 0.094
   checkpoint_every_iterations: 5
   eval_episodes: 3
+  eval_workers: 2
   select_every_iterations: 12
   select_episodes: 6
   select_finalists: 3

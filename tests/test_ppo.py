@@ -86,3 +86,24 @@ def test_finals_keep_the_finalist_that_drove_best_and_its_weights(smoke_cfg, tmp
     encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
     again = evaluate(cfg, result["agent"], encoder, 1, p.sigma_min, seed=p.seed + FINALS_SEED_OFFSET)
     assert again[0]["reward"] == pytest.approx(winner["reward"], abs=1e-9)
+
+
+def test_evaluation_rows_do_not_depend_on_how_many_processes_drive_them(smoke_cfg):
+    """ppo.eval_workers spawned processes (episode k in process k mod 2) drive the same episodes as the
+    trainer's own process: each episode's noise is its own stream, so a process split changes nothing."""
+    from edgedrive.train.ppo_eval import evaluate, shutdown_pools
+    from edgedrive.train.vae import MeanEncoder, load_vae
+
+    torch.manual_seed(0)
+    agent = build_agent(smoke_cfg.ppo, latent_dim=95)
+    encoder = MeanEncoder(load_vae(smoke_cfg.paths.vae).encoder).eval()
+    rows = {}
+    for workers in (1, 2):
+        cfg = dataclasses.replace(smoke_cfg, ppo=dataclasses.replace(smoke_cfg.ppo, eval_workers=workers))
+        try:
+            rows[workers] = evaluate(cfg, agent, encoder, episodes=4, sigma=0.3, seed=11)
+        finally:
+            shutdown_pools()
+    assert len(rows[1]) == 4 and all(r["steps"] > 0 for r in rows[1])
+    assert rows[2] == rows[1]
+    assert len({r["reward"] for r in rows[1]}) > 1  # four different episodes, not one repeated

@@ -38,6 +38,8 @@ nav_center: [6.25, 0.0, 0.0, 0.0, 0.0]
 nav_scale: [0.7, 0.22, 0.34, 0.41, 0.094]
 checkpoint_every_iterations: 5
 eval_episodes: 3
+# Processes that drive the evaluation, selection and finals episodes (the collector's workers wait meanwhile).
+eval_workers: 2
 # Keep the best policy, not the last: every select_every_iterations iterations (0: keep the last policy)
 # the policy drives select_episodes selection episodes (fixed seeds, disjoint from the final
 # evaluation's and generate_dataset's), ranked by completed routes, then mean reward. A round screens;

@@ -404,6 +404,9 @@ class PpoConfig:
     """Iterations between resumable checkpoints."""
     eval_episodes: int
     """Evaluation episodes (from the route's start, σ = sigma_min) after training."""
+    eval_workers: int
+    """Processes that drive train_ppo's evaluation, selection and finals episodes, each episode with its
+    own noise stream (so the results do not depend on this); 1 drives them in the trainer's process."""
     select_every_iterations: int
     """Every this many iterations the policy drives ``select_episodes`` selection episodes (fixed seeds of
     their own, σ = sigma_min) and the best (most routes completed, then mean reward) is the one kept; 0
@@ -423,7 +426,7 @@ class PpoConfig:
     POSITIVE: ClassVar[tuple[str, ...]] = (
         "total_frames", "frames_per_batch", "num_workers", "ppo_epochs", "minibatch_size", "lr", "clip_epsilon",
         "sigma_start", "sigma_min", "sigma_decay_every", "latent_clip", "checkpoint_every_iterations",
-        "select_episodes", "select_finalists", "select_final_episodes",
+        "eval_workers", "select_episodes", "select_finalists", "select_final_episodes",
     )
 
     def check(self) -> None:

@@ -29,7 +29,7 @@ from torchrl.objectives.value import GAE
 from edgedrive.core import atomic, tracking
 from edgedrive.core.config import Config, PpoConfig
 from edgedrive.train.ppo_checkpoints import StopOnSigterm, resume_training_checkpoint, save_policy, save_training_checkpoint
-from edgedrive.train.ppo_eval import EVAL_SEED_OFFSET, evaluate, run_finals, selection_round
+from edgedrive.train.ppo_eval import EVAL_SEED_OFFSET, evaluate, run_finals, selection_round, shutdown_pools
 from edgedrive.train.ppo_report import episode_stats, history_csv, mlflow_names, plot_history, selection_csv
 from edgedrive.train.ppo_setup import (
     Agent,
@@ -266,11 +266,15 @@ def train_and_record(cfg: Config) -> dict:
     import mlflow
 
     start = time.perf_counter()
-    result = train(cfg)
-    seconds = time.perf_counter() - start
-    agent, state = result["agent"], result["state"]
-    encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
-    episodes = evaluate(cfg, agent, encoder, cfg.ppo.eval_episodes, cfg.ppo.sigma_min, seed=cfg.ppo.seed + EVAL_SEED_OFFSET)
+    try:
+        result = train(cfg)
+        seconds = time.perf_counter() - start
+        agent, state = result["agent"], result["state"]
+        encoder = MeanEncoder(load_vae(cfg.paths.vae).encoder).eval()
+        episodes = evaluate(cfg, agent, encoder, cfg.ppo.eval_episodes, cfg.ppo.sigma_min,
+                            seed=cfg.ppo.seed + EVAL_SEED_OFFSET)
+    finally:
+        shutdown_pools()  # the evaluation processes, kept from the first selection round to here
     metrics = _stage_metrics(cfg, result, seconds, episodes)
     plots = Path(cfg.paths.plots) / "train_ppo"
     curves = Path(cfg.paths.reports) / "ppo_learning_curves.png"

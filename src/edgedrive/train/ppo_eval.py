@@ -11,14 +11,17 @@ range (the ``*_SEED_OFFSET`` constants), apart from each other's and the collect
 
 from __future__ import annotations
 
+import atexit
 import logging
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import torch
 
 from edgedrive.core.config import Config
 from edgedrive.sim.env import DriveEnv
-from edgedrive.sim.episodes import drive_episode, training_specs
+from edgedrive.sim.episodes import EpisodeSpec, drive_episode, training_specs
 from edgedrive.train.agent import StateBuilder
 from edgedrive.train.ppo_setup import Agent
 from edgedrive.train.vae import MeanEncoder
@@ -37,38 +40,95 @@ FINALS_SEED_OFFSET = 3 * 10**6
 
 
 # ---- evaluation episodes -----------------------------------------------------------------------
+def episode_noise(seed: int, k: int) -> np.random.Generator:
+    """The exploration noise of evaluation ``seed``'s episode ``k``: a stream of its own, so an episode
+    drives the same whichever process drives it and whatever was driven before it."""
+    return np.random.default_rng([seed, k])
+
+
+@torch.no_grad()
+def _drive(cfg: Config, actor_mean, encoder: MeanEncoder, sigma: float, seed: int, jobs: list[tuple[int, EpisodeSpec]],
+           env: DriveEnv | None = None) -> list[tuple[int, dict]]:
+    """Drive ``jobs`` (episode number, spec) in order; (episode number, its row) for each."""
+    own = env is None
+    env = DriveEnv(cfg.env, training=False) if own else env
+    builder = StateBuilder.from_config(cfg.ppo)
+    rows = []
+    for k, spec in jobs:
+        rng = episode_noise(seed, k)
+
+        def policy(pixels: np.ndarray, nav: np.ndarray):
+            state = builder(encoder(torch.from_numpy(pixels[None])), torch.from_numpy(nav[None]))
+            mean = actor_mean(state)[0].numpy()
+            return mean + sigma * rng.standard_normal(2).astype(np.float32), mean, {}
+
+        summary = drive_episode(env, policy, spec.seed, keep_frames=False, options=spec.options()).summary
+        rows.append((k, {
+            # Reward and mean |offset| are the env's own running totals (float64, summed step by step), as
+            # train_ppo has always reported them; the episode summary's np.sum of the rewards (pairwise)
+            # and mean of the float32 nav offsets differ from them in the last bits.
+            "reward": env.episode_reward,
+            "distance_m": summary["distance_m"],
+            "completed": summary["completed"],
+            "mean_abs_offset_m": env.abs_offset_sum / env.steps,
+            "steps": summary["steps"],
+        }))
+    if own:
+        env.close()
+    return rows
+
+
+_WORKER_ENV: dict[str, DriveEnv] = {}
+
+
+def _drive_in_worker(cfg: Config, actor_mean, encoder: MeanEncoder, sigma: float, seed: int,
+                     jobs: list[tuple[int, EpisodeSpec]]) -> list[tuple[int, dict]]:
+    """A pool process's share: one torch thread, and the env (its roads built once) kept between calls."""
+    torch.set_num_threads(1)
+    key = repr(cfg.env)
+    if key not in _WORKER_ENV:
+        _WORKER_ENV.clear()
+        _WORKER_ENV[key] = DriveEnv(cfg.env, training=False)
+    return _drive(cfg, actor_mean.eval(), encoder.eval(), sigma, seed, jobs, env=_WORKER_ENV[key])
+
+
+_POOL: dict[int, ProcessPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes, started on first use and kept for the trainer's life (a
+    selection round is a few episodes; starting processes for each would cost seconds every round)."""
+    if workers not in _POOL:
+        _POOL[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    return _POOL[workers]
+
+
+def shutdown_pools() -> None:
+    """Stop the evaluation processes (train_ppo calls this when it is done; also at exit)."""
+    while _POOL:
+        _POOL.popitem()[1].shutdown(cancel_futures=True)
+
+
+atexit.register(shutdown_pools)
+
+
 @torch.no_grad()
 def evaluate(cfg: Config, agent: Agent, encoder: MeanEncoder, episodes: int, sigma: float, seed: int) -> list[dict]:
     """Episodes ``seed``, ``seed`` + 1, … in evaluation mode (always from the route's start) on the
-    training distribution's roads in turn (``training_specs``: never a held-out track) with exploration
-    noise ``sigma`` drawn from a generator seeded with ``seed``; per episode its reward, distance,
-    completion, mean |lane offset| and steps."""
-    env = DriveEnv(cfg.env, training=False)
-    builder = StateBuilder.from_config(cfg.ppo)
-    rng = np.random.default_rng(seed)
-
-    def policy(pixels: np.ndarray, nav: np.ndarray):
-        state = builder(encoder(torch.from_numpy(pixels[None])), torch.from_numpy(nav[None]))
-        mean = agent.actor_mean(state)[0].numpy()
-        return mean + sigma * rng.standard_normal(2).astype(np.float32), mean, {}
-
-    results = []
-    for spec in training_specs(cfg.env, seed, episodes):
-        summary = drive_episode(env, policy, spec.seed, keep_frames=False, options=spec.options()).summary
-        results.append(
-            {
-                # Reward and mean |offset| are the env's own running totals (float64, summed step by step), as
-                # train_ppo has always reported them; the episode summary's np.sum of the rewards (pairwise)
-                # and mean of the float32 nav offsets differ from them in the last bits.
-                "reward": env.episode_reward,
-                "distance_m": summary["distance_m"],
-                "completed": summary["completed"],
-                "mean_abs_offset_m": env.abs_offset_sum / env.steps,
-                "steps": summary["steps"],
-            }
-        )
-    env.close()
-    return results
+    training distribution's roads in turn (``training_specs``: never a held-out track), episode k with
+    exploration noise ``sigma`` from its own stream (:func:`episode_noise`); per episode its reward,
+    distance, completion, mean |lane offset| and steps. ``ppo.eval_workers`` processes drive them (episode
+    k in process k mod workers); the rows are the same with any number."""
+    jobs = list(enumerate(training_specs(cfg.env, seed, episodes)))
+    workers = min(cfg.ppo.eval_workers, len(jobs))
+    if workers <= 1:
+        rows = _drive(cfg, agent.actor_mean, encoder, sigma, seed, jobs)
+    else:
+        pool = _pool(workers)
+        futures = [pool.submit(_drive_in_worker, cfg, agent.actor_mean, encoder, sigma, seed, jobs[j::workers])
+                   for j in range(workers)]
+        rows = sorted((row for f in futures for row in f.result()), key=lambda r: r[0])
+    return [row for _, row in rows]
 
 
 # ---- selection tournament ----------------------------------------------------------------------
