@@ -94,7 +94,7 @@ def test_main_prints_and_logs_positive_figures(tmp_path, monkeypatch, capsys):
     assert code == 0
 
     printed = capsys.readouterr().out
-    assert "freshly initialised VAE()" in printed  # no models/vae.pt under tmp_path
+    assert "freshly initialised VAE of the config's sizes" in printed  # no models/vae.pt under tmp_path
     rows = parse_table(printed)
     assert len(rows) >= len(FIGURES)
     for label, value in rows:
@@ -124,3 +124,15 @@ def test_main_prints_and_logs_positive_figures(tmp_path, monkeypatch, capsys):
     assert sorted(r.info.run_name for r in children) == ["bench/ppo_1_worker", "bench/ppo_2_workers"]
     assert all("charts/SPS" in r.data.metrics for r in children)
     assert not (tmp_path / "models").exists() and not (tmp_path / "checkpoints").exists()
+
+
+def test_the_stand_in_vae_has_the_configs_sizes(tmp_path):
+    """Without a trained VAE the benchmark times one of the configured architecture, not VAE()'s defaults
+    (the default config's encoder is half as wide: timing the defaults overstated its cost)."""
+    from edgedrive.train.vae import load_vae
+
+    cfg = from_dict(compose_params(["paths.vae=" + str(tmp_path / "absent.pt")]))
+    path, source = bench.prepare_vae(cfg, tmp_path)
+    vae = load_vae(path)
+    assert (vae.channels, vae.hidden) == (tuple(cfg.vae.channels), cfg.vae.hidden)
+    assert "config's sizes" in source

@@ -216,8 +216,8 @@ def prepare_vae(cfg: Config, workdir: Path) -> tuple[str, str]:
         return str(Path(cfg.paths.vae).resolve()), f"trained ({cfg.paths.vae})"
     torch.manual_seed(cfg.vae.seed)
     path = workdir / "vae.pt"
-    save_vae(path, VAE(cfg.vae.latent_dim, cfg.env.image.height, cfg.env.image.width))
-    return str(path), f"freshly initialised VAE() ({cfg.paths.vae} not found)"
+    save_vae(path, VAE(cfg.vae.latent_dim, cfg.env.image.height, cfg.env.image.width, cfg.vae.channels, cfg.vae.hidden))
+    return str(path), f"freshly initialised VAE of the config's sizes ({cfg.paths.vae} not found)"
 
 
 # ---- the whole benchmark -----------------------------------------------------------------------
