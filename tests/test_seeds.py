@@ -101,7 +101,7 @@ def test_seed_pipeline_on_smoke(smoke_repo: Path) -> None:
     table = json.loads((smoke_repo / "metrics" / "seeds.json").read_text())
     seeds = sorted(int(s) for s in table["seeds"])
     assert seeds == sorted([params["ppo"]["seed"], *extra])
-    episodes = params["dataset"]["episodes"]
+    episodes = params["dataset"]["episodes"] * len(params["dataset"]["sets"])  # dataset.episodes per set
     for seed in extra:
         run = smoke_repo / params["paths"]["seeds"] / str(seed)
         assert (run / "model" / "policy.pt").is_file()
