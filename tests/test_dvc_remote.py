@@ -320,12 +320,13 @@ def test_pushed_pipeline_pulls_into_a_fresh_clone_that_re_runs_nothing_and_the_c
     assert "## edgedrive gate: FAIL" in (worse_out / "summary.md").read_text()
 
 
-WORSE_RECIPE = {"float_output_layer": [], "bias_correction": False, "calibrate_method": "MinMax",
-                "calibration_frames": 16, "calibration_episodes": 0, "rmse_budget": 0.005,
+WORSE_RECIPE = {"float_output_layer": [], "bias_correction": False, "calibrate_method": "MinMax", "per_channel": False,
+                "calibration_frames": 1, "calibration_episodes": 0, "rmse_budget": 0.005,
                 "search_episodes": 1, "search_frames": 1}
-"""A recipe a hurried change could make: min-max ranges from 16 collect frames, no bias correction, and
-the mixed-precision search judged on one frame at the gate's own threshold. On the smoke models the
-search keeps only the actor's output layer float (1 frame: RMSE 0.0017) and the emulated INT8 RMSE on
-the evaluation dataset is 0.0053, over int8_rmse_max 0.005 (the committed smoke recipe: 0.0007). The
-margin is small but the outputs are byte-reproducible, so the verdict is too; a change to quantization or
-the smoke models that flips it fails this test, which then needs a recipe that is worse again."""
+"""A recipe a hurried change could make: per-tensor min-max ranges from a single collect frame, no bias
+correction, and the mixed-precision search judged on one frame at the gate's own threshold. On the smoke
+models of the track-distribution training (2026-12-24) the emulated INT8 RMSE on the evaluation dataset
+is 0.018, over int8_rmse_max 0.005 (the committed smoke recipe: 0.0019). The recipe before it (16
+frames, per-channel) gave 0.0033 there and passed; per-tensor ranges from 2 to 16 frames give 0.0035
+to 0.0059, too near the threshold to stand for "worse". The outputs are byte-reproducible, so the
+verdict is too; a change to quantization or the smoke models that flips it fails this test."""
