@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+
+import yaml
+
 from conftest import ROOT
 from edgedrive.evaluate.results import main
 
@@ -47,8 +51,38 @@ stages:
       md5: 0123
 """, ""))
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == []
-    assert seeds(tmp_path).endswith("| 0 | 5/5 |")
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"dataset": {"sets": {"loop": {}, "heldout": {}}}}, sort_keys=False))
+    (tmp_path / "metrics" / "seeds.json").write_text(json.dumps(STUDY))
+    assert seeds(tmp_path).endswith(STUDY_TABLE)
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "other") == ["seeds/dvc.lock has no stage other"]
+
+
+STUDY = {  # metrics/seeds.json of two seeds (seeds_table writes more keys; these are the ones read)
+    "seeds": {"1": {"int8_rmse": 0.0037653, "distance_ratio": 0.99988, "gates_passed": 3.0, "gates": 3.0},
+              "0": {"int8_rmse": 0.0035114, "distance_ratio": 0.99972, "gates_passed": 2.0, "gates": 3.0}},
+    "sets": {
+        "heldout": {"seeds": {"0": {"completed": 10.0, "episodes": 10.0, "collisions": 0.0, "mean_abs_offset_m": 0.125},
+                              "1": {"completed": 9.0, "episodes": 10.0, "collisions": 1.0, "mean_abs_offset_m": 0.1281}}},
+        "dense": {"seeds": {"0": {"completed": 8.0, "episodes": 10.0, "collisions": 2.0, "mean_abs_offset_m": 0.2195},
+                            "1": {"completed": 7.0, "episodes": 10.0, "collisions": 3.0, "mean_abs_offset_m": 0.174}}},
+        "loop": {"seeds": {"0": {"completed": 10.0, "episodes": 10.0, "collisions": 0.0, "mean_abs_offset_m": 0.2291},
+                           "1": {"completed": 10.0, "episodes": 10.0, "collisions": 0.0, "mean_abs_offset_m": 0.176}}},
+    },
+}
+STUDY_TABLE = """\
+| | seed 0 | seed 1 |
+|---|---|---|
+| `loop` | 10/10, 0, 0.23 m | 10/10, 0, 0.18 m |
+| `heldout` | 10/10, 0, 0.12 m | 9/10, 1, 0.13 m |
+| `dense` | 8/10, 2, 0.22 m | 7/10, 3, 0.17 m |
+| INT8 on the edge: RMSE, PIL distance / host, gates | 0.00351, 0.9997, 2 of 3 | 0.00377, 0.9999, 3 of 3 |"""
+
+
+def test_the_seed_table_has_a_row_per_set_in_the_configs_order_and_the_seeds_in_number_order():
+    from edgedrive.evaluate.results import seed_sets_table
+
+    assert seed_sets_table(STUDY, ["loop", "heldout"]) == STUDY_TABLE  # dense: not in the order, after it
+    assert seed_sets_table(STUDY).splitlines()[2].startswith("| `dense` |")  # no order: by name
 
 
 def _copy_results(tmp_path):

@@ -261,14 +261,35 @@ def stale_inputs(root: Path, lock: str, stage: str) -> list[str]:
 
 
 def seeds(root: Path) -> str:
-    head = "**Three training seeds** (`dvc repro seeds/dvc.yaml`; `reports/seeds.md`, `metrics/seeds.json`)"
+    head = "**Three training seeds** (`dvc repro seeds/dvc.yaml`; `metrics/seeds.json`)"
     stale = stale_inputs(root, "seeds/dvc.lock", "seeds_table")
     if stale:
         return "\n".join([head, "", "Not run on the models above: the committed seed table was made from other "
                            f"results of the main pipeline ({', '.join(f'`{p}`' for p in stale)} changed since), "
                            "so it is not shown here; `dvc repro seeds/dvc.yaml` makes it. Earlier tables are in "
                            "`docs/`."])
-    return "\n".join([head, "", _text(root, "reports/seeds.md")])
+    order = list(yaml.safe_load((root / "params.yaml").read_text())["dataset"]["sets"])
+    return "\n".join([head + ": per evaluation set, routes completed of its episodes (fp32 on the host, σ 0.2), "
+                      "collisions, mean lane offset; every figure, with mean ± std across seeds, in "
+                      "[`reports/seeds.md`](reports/seeds.md).", "", seed_sets_table(_json(root, "metrics/seeds.json"), order)])
+
+
+def seed_sets_table(study: dict, order: list[str] = ()) -> str:
+    """The README's seed table from ``metrics/seeds.json``: a row per evaluation set (in ``order``, then any
+    other) with each seed's routes completed, collisions and mean lane offset, then a row of each seed's
+    deployment figures (INT8 RMSE on the edge, PIL distance ratio, gates passed)."""
+    names = sorted(study["seeds"], key=int)
+    sets = [s for s in order if s in study["sets"]] + sorted(set(study["sets"]) - set(order))
+    lines = ["| | " + " | ".join(f"seed {n}" for n in names) + " |", "|---" * (len(names) + 1) + "|"]
+    for name in sets:
+        rows = study["sets"][name]["seeds"]
+        cells = [f"{rows[n]['completed']:.0f}/{rows[n]['episodes']:.0f}, {rows[n]['collisions']:.0f}, "
+                 f"{rows[n]['mean_abs_offset_m']:.2f} m" for n in names]
+        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+    seeds_ = [study["seeds"][n] for n in names]
+    lines.append("| INT8 on the edge: RMSE, PIL distance / host, gates | " + " | ".join(
+        f"{r['int8_rmse']:.5f}, {r['distance_ratio']:.4f}, {r['gates_passed']:.0f} of {r['gates']:.0f}" for r in seeds_) + " |")
+    return "\n".join(lines)
 
 
 def summary(root: Path) -> str:
