@@ -5,7 +5,7 @@ The team stack's remote is object storage (MinIO in ``docker/compose.yaml``, rem
 S3 server runs, as here, this is the real server the tests and ``scripts/dev remote`` push to and pull
 from. It is a server, not a mock: DVC talks HTTP to it and the objects land in the folder.
 
-  python -m edgedrive.core.webdav_remote --root DIR [--host 127.0.0.1] [--port 8720] [--user dvc]
+  python -m edgedrive.team.webdav_remote --root DIR [--host 127.0.0.1] [--port 8720] [--user dvc]
 
 The password is read from EDGEDRIVE_DVC_REMOTE_PASSWORD (never from the command line, where ``ps`` shows
 it); without one the server refuses to start, and it listens on loopback unless told otherwise.
@@ -69,7 +69,7 @@ def _interrupt(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m edgedrive.core.webdav_remote", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m edgedrive.team.webdav_remote", description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", required=True, type=Path, help="the folder DVC's objects are kept in")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8720)
