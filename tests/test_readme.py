@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import yaml
-
 from conftest import ROOT
 from edgedrive.evaluate.results import main
 
@@ -51,7 +49,8 @@ stages:
       md5: 0123
 """, ""))
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "seeds_table") == []
-    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"dataset": {"sets": {"loop": {}, "heldout": {}}}}, sort_keys=False))
+    episodes = [{"set": name} for _ in range(2) for name in ("loop", "heldout")]  # interleaved, as driven
+    (tmp_path / "metrics" / "generate_dataset.json").write_text(json.dumps({"episodes": episodes}))
     (tmp_path / "metrics" / "seeds.json").write_text(json.dumps(STUDY))
     assert seeds(tmp_path).endswith(STUDY_TABLE)
     assert stale_inputs(tmp_path, "seeds/dvc.lock", "other") == ["seeds/dvc.lock has no stage other"]

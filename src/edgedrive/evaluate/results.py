@@ -163,6 +163,12 @@ def inference(root: Path) -> str:
     return "\n".join(lines)
 
 
+def set_order(generate_dataset: dict) -> list[str]:
+    """The evaluation sets in the config's order, as generate_dataset drove them (its JSON's keys are
+    sorted, its episodes are not)."""
+    return list(dict.fromkeys(str(r.get("set")) for r in generate_dataset["episodes"]))
+
+
 def host_table(root: Path) -> str:
     """Table 5.6 against the thesis, one column per evaluation set (the training loop, tracks never
     trained on, dense traffic: ``dataset.sets``)."""
@@ -170,8 +176,7 @@ def host_table(root: Path) -> str:
     n = len(g["episodes"])
     sets = g.get("sets") or {"all": {"episodes": n, "mean": g["mean"], "completed": g["completed"],
                                      "collisions": g["collisions"], "tracks": []}}
-    order = dict.fromkeys(str(r.get("set")) for r in g["episodes"])  # the config's order (JSON keys are sorted)
-    sets = {name: sets[name] for name in order if name in sets} or sets
+    sets = {name: sets[name] for name in set_order(g) if name in sets} or sets
 
     def row(label: str, thesis: str, cell) -> str:
         return f"| {label} | {thesis} | " + " | ".join(cell(v) for v in sets.values()) + " |"
@@ -268,7 +273,7 @@ def seeds(root: Path) -> str:
                            f"results of the main pipeline ({', '.join(f'`{p}`' for p in stale)} changed since), "
                            "so it is not shown here; `dvc repro seeds/dvc.yaml` makes it. Earlier tables are in "
                            "`docs/`."])
-    order = list(yaml.safe_load((root / "params.yaml").read_text())["dataset"]["sets"])
+    order = set_order(_json(root, "metrics/generate_dataset.json"))
     return "\n".join([head + ": per evaluation set, routes completed of its episodes (fp32 on the host, σ 0.2), "
                       "collisions, mean lane offset; every figure, with mean ± std across seeds, in "
                       "[`reports/seeds.md`](reports/seeds.md).", "", seed_sets_table(_json(root, "metrics/seeds.json"), order)])
