@@ -23,6 +23,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from edgedrive.edge import auth, batch
 from edgedrive.edge import protocol as p
+from edgedrive.edge.server import first_byte_wait
 from edgedrive.edge.models import ModelIntegrityError, NonFiniteOutput, load_policy_pair, sha256_file
 
 from edgedrive.bench.trivial_models import BLOCKS, C, H, LATENT, NAV, W, actor_graph, encoder_graph
@@ -923,3 +924,15 @@ def test_model_options_are_required_without_a_bundle(capsys):
         parse_args(["--encoder", "e.onnx", "--dataset", "d.npz", "--out", "o.npz"])
     err = capsys.readouterr().err
     assert "--encoder-sha256" in err and "--actor" in err and "--bundle" in err
+
+
+@pytest.mark.parametrize("idle, left, expected", [
+    (30.0, None, (30.0, False)),   # proven (or no key): the idle timeout alone
+    (None, None, (None, False)),   # no idle timeout, nothing to finish: wait as long as it takes
+    (30.0, 2.5, (2.5, True)),      # the handshake ends first: its deadline bounds the wait
+    (2.0, 2.5, (2.0, False)),      # the idle timeout ends first
+    (None, 4.0, (4.0, True)),      # no idle timeout: the handshake still bounds it
+    (2.5, 2.5, (2.5, False)),      # a tie is the idle timeout's (reported as idle, not late)
+])
+def test_first_byte_wait_takes_the_nearer_of_idle_and_handshake(idle, left, expected):
+    assert first_byte_wait(idle, left) == expected

@@ -652,18 +652,15 @@ def decode_json(text: str | bytes, what: str = "JSON text", *, max_bytes: int = 
     """A peer's JSON ``text``, bounded: at most ``max_bytes`` (UTF-8) and ``max_depth`` levels of nesting,
     both checked before ``json.loads`` runs. Raises :class:`BadJson` naming ``what`` and the reason (never
     a ``RecursionError`` or ``UnicodeDecodeError``)."""
-    if isinstance(text, (bytes, bytearray, memoryview)):
-        data = bytes(text)
-        if len(data) > max_bytes:
-            raise BadJson(f"{what} is {len(data)} bytes, over the {max_bytes}-byte cap for JSON")
+    data = bytes(text) if isinstance(text, (bytes, bytearray, memoryview)) else None
+    size = len(data) if data is not None else len(text.encode("utf-8", errors="surrogatepass"))
+    if size > max_bytes:
+        raise BadJson(f"{what} is {size} bytes, over the {max_bytes}-byte cap for JSON")
+    if data is not None:
         try:
             text = data.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise BadJson(f"{what} is not UTF-8: {exc.reason} at byte {exc.start}") from None
-    else:
-        size = len(text.encode("utf-8", errors="surrogatepass"))
-        if size > max_bytes:
-            raise BadJson(f"{what} is {size} bytes, over the {max_bytes}-byte cap for JSON")
     depth = json_depth(text)
     if depth > max_depth:
         raise BadJson(f"{what} is nested {depth} deep, deeper than the {max_depth} levels accepted")

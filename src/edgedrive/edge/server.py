@@ -106,6 +106,15 @@ class _HandshakeLate(Exception):
     """The client had not proved the key within the handshake timeout of its accept."""
 
 
+def first_byte_wait(idle_s: float | None, handshake_left_s: float | None) -> tuple[float | None, bool]:
+    """How long to wait for a frame's first byte (None: no bound) and whether the handshake's deadline,
+    not the idle timeout, is what bounds it. ``handshake_left_s``: the time left to finish the
+    handshake (positive), None once it is proven or when the edge takes no key."""
+    if handshake_left_s is not None and (idle_s is None or handshake_left_s < idle_s):
+        return handshake_left_s, True
+    return idle_s, False
+
+
 @dataclass
 class _Link:
     """One connection's state: its authentication (a key only) and what the log line reports."""
@@ -237,13 +246,10 @@ class EdgeServer:
         """The next frame, None on a clean EOF; the idle timeout bounds the wait for its first byte, the
         frame timeout the rest of it, and until the proof the handshake's deadline bounds both."""
         handshake = None if link.proven else link.handshake_deadline
-        idle, handshake_first = self.idle_timeout_s, False
-        if handshake is not None:
-            left = handshake - time.monotonic()
-            if left <= 0:
-                raise _HandshakeLate()
-            handshake_first = idle is None or left < idle
-            idle = left if handshake_first else idle
+        left = None if handshake is None else handshake - time.monotonic()
+        if left is not None and left <= 0:
+            raise _HandshakeLate()
+        idle, handshake_first = first_byte_wait(self.idle_timeout_s, left)
         conn.settimeout(idle)
         try:
             conn.recv(1, socket.MSG_PEEK)

@@ -77,6 +77,11 @@ class Reply:
     round_trip_s: float
 
 
+def _values(values: np.ndarray) -> str:
+    """An action's values as an error message prints them."""
+    return "[" + ", ".join(f"{float(v):.7g}" for v in values) + "]"
+
+
 class EdgeClient:
     """A TCP client of the edge server. ``key``: the shared key (None: an unauthenticated link);
     ``expected``: READY info values the edge must report (the bundle's ``encoder_sha256`` and
@@ -208,17 +213,19 @@ class EdgeClient:
         """ValueOutOfRange unless the mean lies in the action space and the action in the space widened
         by ``action_noise`` (both finite already: decode_action)."""
         low, high, noise = self.action_low, self.action_high, self.action_noise
-        space = (f"[{low[0]:g}, {high[0]:g}] per dimension" if len(set(low)) == 1 and len(set(high)) == 1
-                 else f"low {low.tolist()} high {high.tolist()}")
-        def text(values: np.ndarray) -> str:
-            return "[" + ", ".join(f"{float(v):.7g}" for v in values) + "]"
-
         if mean is not None and not ((mean >= low) & (mean <= high)).all():
-            raise protocol.ValueOutOfRange(f"mean {text(mean)} lies outside the action space {space}")
+            raise protocol.ValueOutOfRange(f"mean {_values(mean)} lies outside the action space {self._space()}")
         if not ((action >= low - noise) & (action <= high + noise)).all():
             widened = (f" widened by {NOISE_SIGMAS:g} σ = {noise:g} of the edge's sampling noise" if noise
                        else " (the edge is deterministic)")
-            raise protocol.ValueOutOfRange(f"action {text(action)} lies outside the action space {space}{widened}")
+            raise protocol.ValueOutOfRange(f"action {_values(action)} lies outside the action space "
+                                           f"{self._space()}{widened}")
+
+    def _space(self) -> str:
+        """The action space as an error message names it (built only when one is raised)."""
+        low, high = self.action_low, self.action_high
+        return (f"[{low[0]:g}, {high[0]:g}] per dimension" if len(set(low)) == 1 and len(set(high)) == 1
+                else f"low {low.tolist()} high {high.tolist()}")
 
     def close(self) -> None:
         if self.sock is not None:
@@ -326,9 +333,13 @@ class EdgeClient:
             return False  # receive reports it
         if len(head) < protocol.HEADER_SIZE:
             return False
-        magic, version, msg_type, flags, _, _ = protocol.HEADER.unpack(head)
-        known = msg_type in {int(t) for t in protocol.MessageType}
-        return magic == protocol.MAGIC and version == protocol.VERSION and (not flags & protocol.FLAG_MAC or not known)
+        try:
+            header = protocol.decode_header(head)
+        except protocol.UnknownMessageType:
+            return True  # magic and version held: a whole header of a type this side does not know
+        except protocol.ProtocolError:
+            return False
+        return not header.flags & protocol.FLAG_MAC
 
     def _error_reply(self, frame: protocol.Frame, sealed: bool = True) -> EdgeDead:
         """The exception an ERROR reply means; a malformed one is EdgeDead too, never a protocol error."""
