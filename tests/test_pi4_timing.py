@@ -14,7 +14,7 @@ from edgedrive.pi import pi4_estimate, pi4_timing
 from edgedrive.pi import timing_validation as tv
 from edgedrive.pi.block_pricing import Price, mca_source, parse_mca
 from edgedrive.pi.pi4_timing import Activity, TimingParams
-from edgedrive.pi.timing_profile import Block, TimingError, parse_timing
+from edgedrive.pi.timing_profile import Block, TimingError, parse_sections, parse_timing
 
 NOP, RET = "1f2003d5", "c0035fd6"  # nop; ret (little-endian arm64)
 
@@ -50,6 +50,20 @@ def test_parse_timing_known_answer():
 def test_parse_timing_refuses(text, message):
     with pytest.raises(TimingError, match=message):
         parse_timing(text)
+
+
+def test_parse_sections_splits_a_run_of_many_programs():
+    one = parse_timing(_profile())
+    assert parse_sections(_profile()) == [one]  # no section line: one section
+    two = "section 0\n" + _profile() + "section 1\n" + _profile().replace("region 3 2 13", "region 3 5 13") + "section 2\n"
+    first, second = parse_sections(two)  # the guest ended with a marker: nothing after the last
+    assert first == one and second[3].closings == 5 and second[3].blocks == one[3].blocks
+    with pytest.raises(TimingError, match="is not section 1"):
+        parse_sections("section 0\n" + _profile() + "section 2\n" + _profile())
+    with pytest.raises(TimingError, match="before its first section"):
+        parse_sections(_profile() + "section 0\n" + _profile())
+    with pytest.raises(TimingError, match="no region"):
+        parse_sections("section 0\nsection 1\n" + _profile())
 
 
 def test_mca_summary_per_region():

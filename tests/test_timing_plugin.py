@@ -132,6 +132,43 @@ def test_the_timing_plugin_counts_what_the_counter_counts_and_repeats_itself(gue
 
 
 @pytest.mark.slow
+def test_one_guest_times_many_bundles_in_sections(guest, tmp_path):
+    """insn_guest.py --bundles: one section a bundle, in order, each cleared of the one before (two
+    copies of a bundle count alike, not the second twice the first: the primer puts the first on the
+    second's footing), each counting its bundle's calls about as a process of its own does (which, with
+    no primer, runs its Python paths colder)."""
+    from edgedrive.bench.trivial_models import C, H, LATENT, W
+    from edgedrive.deploy.bundle import write_manifest
+
+    timed, _ = guest
+    rng = np.random.default_rng(0)
+    dirs = []
+    for i in range(2):
+        d = tmp_path / f"b{i}"
+        d.mkdir()
+        save(encoder_graph(np.random.default_rng(0)), d / "encoder.onnx")
+        save(actor_graph(np.random.default_rng(1)), d / "actor.onnx")
+        write_manifest(d, "fp32", LATENT, [H, W, C], 0.2, {"vae_sha256": "0", "policy_sha256": "0"})
+        dirs.append(d)
+    inputs = tmp_path / "in.npz"
+    np.savez(inputs, pixels=rng.integers(0, 256, (3, H, W, C), dtype=np.uint8), nav=rng.normal(size=(3, 5)).astype(np.float32))
+    first, second = timed_runs.time_bundles(timed, dirs, inputs, 2)
+    alone = timed_runs.time_bundle(timed, dirs[0], inputs, 2)
+    for name in ("encoder", "actor"):
+        assert first[name].closings == second[name].closings == 2
+        # onnxruntime now and then runs a call a few hundred instructions heavier (docs/pi4-timing-model.md):
+        # on these tiny bundles that is a few tenths of a percent, so an absolute slack of 1,000 beside 0.2 %
+        assert abs(second[name].insns - first[name].insns) <= 0.002 * first[name].insns + 1000
+        assert abs(first[name].insns - alone[name].insns) / alone[name].insns < 0.03
+        assert first[name].caches["l1d"]["loads"] > 0
+    again = timed_runs.time_bundles(timed, dirs, inputs, 2)  # the same list repeats, to the same slack
+    assert [sorted(r) for r in again] == [sorted(first), sorted(second)]
+    for was, now in zip((first, second), again):
+        for name in ("encoder", "actor"):
+            assert abs(now[name].insns - was[name].insns) <= 0.002 * was[name].insns + 1000
+
+
+@pytest.mark.slow
 def test_weights_larger_than_the_l2_are_streamed_from_dram_and_ncnn_runs_the_rebuilt_model(guest):
     """Equal work in the real ncnn, one layer each: a fully connected 4096 -> 512 (2 M weights, which ncnn
     keeps as fp16 on an ARMv8.0 core, as benchncnn's options ask: 4 MB, 4x the L2, read once per inference

@@ -15,7 +15,7 @@ from pathlib import Path
 from edgedrive.pi import insn_count
 from edgedrive.pi.block_pricing import BlockPricer
 from edgedrive.pi.pi4_timing import Activity, activity, hot_blocks
-from edgedrive.pi.timing_profile import Region, TimingError, Uarch, run_timed
+from edgedrive.pi.timing_profile import Region, TimingError, Uarch, run_timed, run_timed_sections
 
 NCNN_WARMUP_TAG, NCNN_RUN_TAG = 2, 3  # ncnn_guest.py's tags
 LINK_REGIONS = {"receive": 4, "reply": 5}  # link_guest.py's
@@ -61,6 +61,39 @@ def time_bundle(guest: TimedGuest, bundle: Path, inputs: Path, frames: int) -> d
     if missing:
         raise TimingError(f"the timed bundle {bundle} recorded no {', '.join(missing)} region")
     return {name: regions[tag] for name, tag in BUNDLE_REGIONS.items()}
+
+
+def time_bundles(guest: TimedGuest, bundles: list[Path], inputs: Path, frames: int) -> list[dict[str, Region]]:
+    """Each bundle's encoder and actor regions, all timed in one guest process (insn_guest.py --bundles:
+    one section a bundle, the caches and the predictor carried from one to the next, each bundle's own
+    warm-up before its frames). The first bundle runs once more ahead of the list, its section dropped:
+    a process's first bundle finds Python's and onnxruntime's own paths colder than the rest do (1.5 %
+    more instructions on a trivial model), and no candidate should pay for its place. A bundle's figures
+    may differ slightly from its own process's (its arrays land at other addresses); the same list in
+    the same order repeats."""
+    from edgedrive.deploy.bundle import verify_bundle
+    from edgedrive.pi.insn_guest import DEFAULT_WARMUP
+    from edgedrive.pi.rootfs import GUEST_PYTHON
+
+    if not bundles:
+        return []
+    for b in bundles:
+        verify_bundle(b)
+    argv = [GUEST_PYTHON, str(Path(guest.src).resolve() / "edgedrive" / "pi" / "insn_guest.py"), "--bundles",
+            str(Path(inputs).resolve()), str(frames), str(DEFAULT_WARMUP),
+            *(str(Path(b).resolve()) for b in [bundles[0], *bundles])]
+    sections = run_timed_sections(guest.counter, guest.plugin, guest.uarch, argv, insn_count.guest_env(guest.src),
+                                  guest.cpu, wrap=no_aslr)
+    if len(sections) != len(bundles) + 1:
+        raise TimingError(f"{len(bundles)} bundles (and a primer) timed in one guest wrote {len(sections)} sections")
+    sections = sections[1:]
+    out = []
+    for b, regions in zip(bundles, sections):
+        missing = [name for name, tag in BUNDLE_REGIONS.items() if tag not in regions]
+        if missing:
+            raise TimingError(f"the timed bundle {b} recorded no {', '.join(missing)} region")
+        out.append({name: regions[tag] for name, tag in BUNDLE_REGIONS.items()})
+    return out
 
 
 def ncnn_argv(src: Path, param: Path, shape: tuple[int, int, int], warmup: int, runs: int) -> list[str]:

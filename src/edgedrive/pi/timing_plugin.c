@@ -24,6 +24,11 @@
  *   "block ID VADDR N_INSNS HEXBYTES"                             each translation executed in a region
  *   "bexec TAG ID COUNT L1D_MISSES L2_MISSES BRANCH_MISSES"        per block and region tag
  *   "error MESSAGE"                                               if anything was inconsistent
+ * Sections: a marker of tag SECTION_TAG (opened; its closing is ignored) writes what was counted so far
+ * under "section N" (N = 0, 1, ...) and clears the regions and the blocks' counts, not the caches or the
+ * predictor: one guest process times several programs in a row (insn_guest.py --bundles), each
+ * section read as a run of its own. What follows the last section marker is written at exit under the
+ * next section's line; a run with no section marker is written as before, with no section line.
  */
 #include <stdbool.h>
 #include <stddef.h>
@@ -39,6 +44,7 @@ EXPORT int qemu_plugin_version = 1;
 
 #define MAX_TAGS 8
 #define NO_TAG MAX_TAGS
+#define SECTION_TAG (MAX_TAGS - 1)
 
 struct block {
     uint64_t id;
@@ -73,6 +79,9 @@ static struct totals at_open, sums[MAX_TAGS];
 static uint64_t insns_now, loads_now, stores_now, load_bytes_now, store_bytes_now;
 static char *out_path;
 static const char *error;
+static unsigned sections; /* section markers seen */
+
+static void write_section(void);
 
 static void snapshot(struct totals *t)
 {
@@ -192,6 +201,14 @@ static void on_syscall(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint
         return;
     }
     simulating = true;
+    if (tag == SECTION_TAG) {
+        if (open_tag != NO_TAG) {
+            error = "a section marker inside a region";
+        } else if (!end) {
+            write_section();
+        }
+        return;
+    }
     if (!end) {
         if (open_tag != NO_TAG) {
             error = "a region was opened while another was open";
@@ -225,20 +242,8 @@ static void on_syscall(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint
     open_tag = NO_TAG;
 }
 
-static void on_atexit(qemu_plugin_id_t id, void *userdata)
+static void write_profile(FILE *out)
 {
-    (void)id; (void)userdata;
-    FILE *out = fopen(out_path, "w");
-    if (!out) {
-        fprintf(stderr, "timing: cannot write %s\n", out_path);
-        return;
-    }
-    if (error) {
-        fprintf(out, "error %s\n", error);
-    }
-    if (open_tag != NO_TAG) {
-        fprintf(out, "error region %u was still open at exit\n", open_tag);
-    }
     static const char *names[3] = {"l1d", "l1i", "l2"};
     for (unsigned t = 0; t < MAX_TAGS; t++) {
         const struct totals *s = &sums[t];
@@ -284,6 +289,51 @@ static void on_atexit(qemu_plugin_id_t id, void *userdata)
             }
         }
     }
+}
+
+static void clear_counts(void)
+{
+    memset(sums, 0, sizeof sums);
+    for (struct block *b = blocks; b; b = b->next) {
+        memset(b->count, 0, sizeof b->count);
+        memset(b->l1d_miss, 0, sizeof b->l1d_miss);
+        memset(b->l2_miss, 0, sizeof b->l2_miss);
+        memset(b->branch_miss, 0, sizeof b->branch_miss);
+    }
+}
+
+static void write_section(void)
+{
+    FILE *out = fopen(out_path, sections ? "a" : "w");
+    if (!out) {
+        error = "cannot write the output file at a section marker";
+        return;
+    }
+    fprintf(out, "section %u\n", sections);
+    write_profile(out);
+    fclose(out);
+    sections++;
+    clear_counts();
+}
+
+static void on_atexit(qemu_plugin_id_t id, void *userdata)
+{
+    (void)id; (void)userdata;
+    FILE *out = fopen(out_path, sections ? "a" : "w");
+    if (!out) {
+        fprintf(stderr, "timing: cannot write %s\n", out_path);
+        return;
+    }
+    if (sections) {
+        fprintf(out, "section %u\n", sections);
+    }
+    if (error) {
+        fprintf(out, "error %s\n", error);
+    }
+    if (open_tag != NO_TAG) {
+        fprintf(out, "error region %u was still open at exit\n", open_tag);
+    }
+    write_profile(out);
     fclose(out);
 }
 

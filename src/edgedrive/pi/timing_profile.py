@@ -181,6 +181,30 @@ def parse_timing(text: str) -> dict[int, Region]:
     return out
 
 
+def parse_sections(text: str) -> list[dict[int, Region]]:
+    """The output of a run with section markers → each section's regions, in order (a run without
+    section lines is one section). The part after the last marker may hold no region (the guest ended
+    with a marker); any other section without one raises TimingError, as :func:`parse_timing` does."""
+    chunks: list[list[str]] = [[]]
+    expected = 0
+    for line in text.splitlines():
+        f = line.split()
+        if f[:1] == ["section"]:
+            if len(f) != 2 or f[1] != str(expected):
+                raise TimingError(f"the timing profile's section line {line!r} is not section {expected}")
+            expected += 1
+            if expected == 1:
+                if any(l.strip() for l in chunks[0]):
+                    raise TimingError("the timing profile has records before its first section line")
+                chunks = []
+            chunks.append([])
+            continue
+        chunks[-1].append(line)
+    if expected and len(chunks) > 1 and not any(l.strip() for l in chunks[-1]):
+        chunks.pop()  # nothing after the last marker
+    return [parse_timing("\n".join(c)) for c in chunks]
+
+
 # ---------------------------------------------------------------------------------------------
 # Building and running (side effects)
 
@@ -209,6 +233,20 @@ def run_timed(counter: insn_count.Counter, plugin: Path, uarch: Uarch, argv: Seq
     qemu's CPU model ``cpu`` (``edge.qemu_cpu``), in exactly the environment ``env`` (the qemu command line
     passed through ``wrap`` if given); its regions by tag. A non-zero exit or a missing output raises
     TimingError."""
+    return parse_timing(_timed_output(counter, plugin, uarch, argv, env, cpu, timeout, wrap))
+
+
+def run_timed_sections(counter: insn_count.Counter, plugin: Path, uarch: Uarch, argv: Sequence[str],
+                       env: Mapping[str, str], cpu: str, timeout: float = 3600.0,
+                       wrap: Callable[[list[str]], list[str]] | None = None) -> list[dict[int, Region]]:
+    """As :func:`run_timed`, for a guest program that writes sections (the plugin's section marker):
+    each section's regions, in order."""
+    return parse_sections(_timed_output(counter, plugin, uarch, argv, env, cpu, timeout, wrap))
+
+
+def _timed_output(counter: insn_count.Counter, plugin: Path, uarch: Uarch, argv: Sequence[str],
+                  env: Mapping[str, str], cpu: str, timeout: float,
+                  wrap: Callable[[list[str]], list[str]] | None) -> str:
     try:
         qemu = insn_count.check_qemu()
         program = insn_count.guest_file(counter.rootfs, argv[0])
@@ -230,4 +268,4 @@ def run_timed(counter: insn_count.Counter, plugin: Path, uarch: Uarch, argv: Seq
                               f"{done.stderr.strip()[-2000:]}")
         if not out.is_file():
             raise TimingError(f"the timing plugin wrote nothing (was it loaded?): {done.stderr.strip()[-2000:]}")
-        return parse_timing(out.read_text())
+        return out.read_text()
