@@ -122,12 +122,21 @@ stages:
       - src/edgedrive/train
       - src/edgedrive/sim
       - src/edgedrive/edge
+      - src/edgedrive/pi
+      - src/edgedrive/evaluate/quantize_stage.py
+      - docker/edge-requirements.txt
       - ${paths.onnx}/fp32
       - ${paths.frames}
+      - ${paths.timing_model}
     params:
       - quantize
       - env
       - dataset.sigma
+      - edge.qemu_cpu
+      - edge.debian_suite
+      - edge_cost.timing_frames
+      - edge_cost.pi4
+      - edge_cost.model
     outs:
       - ${paths.onnx}/fp16
       - ${paths.onnx}/int8

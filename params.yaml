@@ -164,6 +164,8 @@ quantize:
   search_episodes: 4
   search_frames: 1024
   drive_seed: 4000000
+  cost: pi4_estimated
+  min_saving: 0.01
 edge:
   runtime: rootfs
   host: 127.0.0.1

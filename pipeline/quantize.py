@@ -1,8 +1,8 @@
-"""DVC stage quantize: the fp32 bundle + collect frames → FP16 and INT8 bundles and their sizes (reads params.yaml)."""
+"""DVC stage quantize: the fp32 bundle + collect frames → FP16 and INT8 bundles, the INT8 layers chosen by RMSE and estimated Pi 4 time (reads params.yaml)."""
 
 import sys
 
-from edgedrive.deploy.quantize import quantize_stage
+from edgedrive.evaluate.quantize_stage import quantize_stage
 from edgedrive.core.stage import stage_main
 
 if __name__ == "__main__":

@@ -88,12 +88,21 @@ stages:
         - src/edgedrive/deploy/bundle.py
         - src/edgedrive/deploy
         - src/edgedrive/edge
+        - src/edgedrive/pi
+        - src/edgedrive/evaluate/quantize_stage.py
+        - docker/edge-requirements.txt
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.frames}
+        - ${paths.timing_model}
       params:
         - quantize
         - env
         - dataset.sigma
+        - edge.qemu_cpu
+        - edge.debian_suite
+        - edge_cost.timing_frames
+        - edge_cost.pi4
+        - edge_cost.model
       outs:
         - ${paths.seeds}/${item}/model/onnx/fp16
         - ${paths.seeds}/${item}/model/onnx/int8

@@ -247,7 +247,7 @@ def test_a_qemu_without_plugins_fails_the_stage_closed(tmp_path, monkeypatch, bu
     with pytest.raises(StageError) as failed:
         edge_count_stage(cfg)
     message = str(failed.value)
-    assert message.startswith("counting or timing the fp32 bundle failed: ")  # the first bundle, before any count
+    assert message.startswith("counting the fp32 bundle failed: ")  # the first bundle, before any count or estimate
     assert f"{fake_path / 'qemu-aarch64'} does not accept -plugin" in message
     assert not (Path(cfg.paths.metrics) / "edge_count.json").exists()
     after = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if not p.name.startswith("mlflow.db"))
@@ -290,14 +290,14 @@ def test_each_precision_is_counted_and_estimated_on_its_own_bundle(tmp_path):
 
 def test_edge_count_needs_the_fitted_model(tmp_path):
     cfg = dataclasses.replace(CFG, paths=dataclasses.replace(CFG.paths, metrics=str(tmp_path)))
-    from edgedrive.evaluate.edge_count import read_timing_model
+    from edgedrive.pi.bundle_timing import BundleTimingError, TimingModel
 
     path = Path(cfg.paths.metrics) / "pi4_timing.json"
-    with pytest.raises(StageError, match="dvc repro pi4_timing"):
-        read_timing_model(path)
+    with pytest.raises(BundleTimingError, match="dvc repro pi4_timing"):
+        TimingModel.read(path)
     path.write_text("{}")
-    with pytest.raises(StageError, match="not a pi4_timing result"):
-        read_timing_model(path)
+    with pytest.raises(BundleTimingError, match="not a pi4_timing result"):
+        TimingModel.read(path)
 
 
 def test_the_gate_refuses_to_run_without_counts(tmp_path):

@@ -84,7 +84,8 @@ def staged(tmp_path_factory) -> dict:
         reports=str(root / "reports"),
         dataset=str(root / "no-such-eval-dataset"),  # calibration must never look here
     )
-    cfg = dataclasses.replace(cfg, paths=paths)
+    # the bundle contracts, not the cost descent (tests/test_mixed_precision.py times candidates on the Pi model)
+    cfg = dataclasses.replace(cfg, paths=paths, quantize=dataclasses.replace(cfg.quantize, cost="none"))
     frames, nav = road_frames(N_FRAMES)
     frames_dir = Path(paths.frames)
     entries = [

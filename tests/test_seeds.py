@@ -76,7 +76,7 @@ def test_seed_config_moves_every_written_path_under_the_seed() -> None:
 
 
 def test_each_seed_stage_names_its_main_stage_function() -> None:
-    from edgedrive.deploy.quantize import quantize_stage
+    from edgedrive.evaluate.quantize_stage import quantize_stage
     from edgedrive.studies.seeds import SEED_STAGES, seed_stage_function
 
     assert list(SEED_STAGES) == ["generate_dataset", "quantize", "edge_eval", "pil", "gate"]

@@ -41,6 +41,10 @@ quantize:
   calibration_episode_frames: 64
   search_episodes: 2
   search_frames: 64
+  # no cost descent here: its timed guests would add about a minute to every smoke pipeline run (the
+  # tests' build, the seed study, the CI job's worse candidate); tests/test_mixed_precision.py runs the
+  # stage with it (quantize.cost pi4_estimated, the default) on a small bundle of its own
+  cost: none
 pil:
   episodes: 3  # gates.runs medians need 3 runs
   realtime_episodes: 1

@@ -30,3 +30,9 @@ search_episodes: 4
 search_frames: 1024
 # calibration episodes on seeds 4000000-4000001, search episodes on 4000002-4000005
 drive_seed: 4000000
+# What else the search weighs: each candidate's estimated Pi 4 time per inference (the pi4_timing stage's
+# model on the search frames). From the fewest float layers that meet the budget, a layer (or a whole
+# model) moves to float when that lowers the estimate by more than min_saving of it and the RMSE stays
+# within budget: INT8 stays only where it pays on the Pi (edgedrive.deploy.mixed_precision).
+cost: pi4_estimated
+min_saving: 0.01

@@ -503,6 +503,9 @@ class DatasetConfig:
                 raise ConfigError(f"dataset.sets.{name} has no track: list some or generate some")
 
 
+QUANTIZE_COSTS = ("pi4_estimated", "none")
+
+
 @dataclass
 class QuantizeConfig:
     """Post-training quantization with onnxruntime's tooling."""
@@ -536,6 +539,13 @@ class QuantizeConfig:
     drive_seed: int
     """The calibration episodes drive seeds drive_seed, drive_seed + 1, ..., the search episodes the next
     ones: never one of the evaluation dataset's."""
+    cost: str
+    """What the search weighs besides the RMSE: ``pi4_estimated`` (each candidate bundle's estimated
+    Raspberry Pi 4 time per inference under the pi4_timing stage's model; INT8 stays only where it pays)
+    or ``none`` (the fewest float layers that meet the budget, whatever they cost)."""
+    min_saving: float
+    """With cost pi4_estimated: a move to float is kept when it lowers the bundle's estimate by more than
+    this share of it (a margin over the estimate's last digits, and over changes too small to matter)."""
 
     PREFIX: ClassVar[str] = "quantize"
     POSITIVE: ClassVar[tuple[str, ...]] = (
@@ -558,6 +568,9 @@ class QuantizeConfig:
         if self.calibration_episodes < 0:
             raise ConfigError(f"quantize.calibration_episodes must be >= 0, got {self.calibration_episodes}")
         _require_choice("quantize.calibrate_method", self.calibrate_method, ("MinMax", "Entropy", "Percentile"))
+        _require_choice("quantize.cost", self.cost, QUANTIZE_COSTS)
+        if not 0 <= self.min_saving < 1:
+            raise ConfigError(f"quantize.min_saving must be in [0, 1), got {self.min_saving}")
 
 
 @dataclass

@@ -14,6 +14,11 @@
   driving episodes whose seeds the evaluation dataset does not use): :mod:`edgedrive.deploy.mixed_precision`
   searches, :class:`Int8Builder` builds and measures each candidate. Every candidate reuses one
   pre-processing and one calibration per model (onnxruntime's ``calibration_cache_path``).
+- Cost: with ``quantize.cost`` pi4_estimated the stage is given a :data:`BundleCosts` (bundles'
+  estimated Raspberry Pi 4 time per inference, many in one guest process, from
+  :mod:`edgedrive.pi.bundle_timing`, which this part of the package may not import:
+  :mod:`edgedrive.evaluate.quantize_stage` hands it in), and the search keeps a layer INT8 only where
+  the estimate says it pays.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ import logging
 import shutil
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -41,7 +47,8 @@ from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, QuantizeConfig
 from edgedrive.core.sampling import evenly_spaced
 from edgedrive.deploy.export import ort_session, run_bundle
-from edgedrive.deploy.mixed_precision import Layer, SearchResult, greedy_float_layers, quantizable_layers, search_markdown
+from edgedrive.deploy.mixed_precision import (DescentResult, Layer, SearchResult, cost_descent, descent_order,
+                                             greedy_float_layers, quantizable_layers, search_markdown)
 from edgedrive.core.stage import StageError
 from edgedrive.core.stats import rmse_vs_reference
 
@@ -61,6 +68,11 @@ CALIBRATION_METHODS = {
     "Entropy": CalibrationMethod.Entropy,
     "Percentile": CalibrationMethod.Percentile,
 }
+BundleCosts = Callable[[list[Path]], list[float]]
+"""Bundle directories → each one's cost per inference (estimated Pi 4 milliseconds), in order."""
+CostOpener = Callable[["FrameSet"], AbstractContextManager[BundleCosts]]
+"""Frames the cost may run the bundles on (the search frames) → a context giving the :data:`BundleCosts`."""
+COST_LABEL = "estimated Pi 4 ms per inference (timing model of the pi4_timing stage, search frames)"
 SANITY_LABEL = "host onnxruntime, calibration and search frames (not the gate figure)"
 """The RMSEs this stage reports are measured on this host on the calibration and search frames; the
 gate figure is edge_eval's RMSE on the evaluation dataset on the (emulated) Pi."""
@@ -292,7 +304,7 @@ class Int8Builder:
                 {bundle.ACTOR_INPUTS[0]: c.latent32, bundle.ACTOR_INPUTS[1]: c.nav},
             )
             marker.write_text(json.dumps([float(d) for d in delta]))
-        return directory
+        return self._sealed(directory, "int8")
 
     def correction(self, directory: Path) -> list[float]:
         """The output-bias correction applied in ``directory`` (empty without bias correction)."""
@@ -303,7 +315,15 @@ class Int8Builder:
         """A bundle in which ``layer`` alone is INT8 (its model's other layers and the other model float)."""
         quantized = self._model(layer.model, [], [layer.node], "only")
         other = next(n for n in bundle.FILES if n != layer.model)
-        return self._directory({layer.model: quantized, other: self.fp32 / other})
+        return self._sealed(self._directory({layer.model: quantized, other: self.fp32 / other}), "int8")
+
+    def _sealed(self, directory: Path, precision: str) -> Path:
+        """``directory`` with a manifest of its files as they are now (the guest that times a candidate
+        verifies it as it verifies any bundle)."""
+        if not (directory / bundle.MANIFEST_FILE).exists():
+            m = bundle.read_bundle(self.fp32)
+            bundle.write_manifest(directory, precision, m["latent_dim"], m["image_shape"], m["eval_sigma"], m["source"])
+        return directory
 
 
 def bundle_rmse(directory: Path, frames: FrameSet) -> float:
@@ -421,35 +441,76 @@ def layer_sqnr(builder: Int8Builder, frames: FrameSet) -> dict[str, dict[str, fl
     return out
 
 
-def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig) -> dict:
-    """Contributions, the greedy search and each step's costs; the chosen bundle's directory."""
+def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig, cost: BundleCosts | None = None) -> dict:
+    """Contributions, the greedy search and each step's costs, and with ``cost`` each layer's
+    single-layer saving and the cost descent from the greedy set; the chosen bundle's directory."""
     layers = [layer for layer in builder.layers if layer.key not in builder.fixed]
     contributions = {layer.key: bundle_rmse(builder.single_layer(layer), frames) for layer in layers}
-    result = greedy_float_layers(layers, lambda keys: bundle_rmse(builder.bundle(keys), frames), q.rmse_budget,
-                                 q.max_float_layers)
+    rmse = lambda keys: bundle_rmse(builder.bundle(keys), frames)  # noqa: E731
+    result = greedy_float_layers(layers, rmse, q.rmse_budget, q.max_float_layers)
+    chosen_float = list(result.float_layers)
+    descent: DescentResult | None = None
+    savings: dict[str, float] = {}
+    estimated: dict[str, float] = {}
+    step_ms: list[float] = []
+    if cost is not None and result.met_budget:
+        # one guest process: the fp32 bundle, each layer alone INT8, and every step of the greedy path
+        step_dirs = [builder.bundle(frozenset(step.float_layers)) for step in result.steps]
+        values = _costs(cost, [builder.fp32, *(builder.single_layer(layer) for layer in layers), *step_dirs])
+        estimated["fp32"], step_ms = values[0], values[1 + len(layers):]
+        savings = {layer.key: v - values[0] for layer, v in zip(layers, values[1:1 + len(layers)])}
+        estimated["all_int8"] = step_ms[0]
+        groups = {name: [layer.key for layer in layers if layer.model == name] for name in bundle.FILES}
+        measured = lambda sets: _costs(cost, [builder.bundle(keys) for keys in sets])  # noqa: E731
+        descent = cost_descent(descent_order(savings, {k: v for k, v in groups.items() if v}), chosen_float,
+                               step_ms[-1], measured, rmse, result.rmse, q.rmse_budget, q.min_saving)
+        chosen_float = descent.float_layers
+        for move in descent.moves:
+            log.info("descent: %s float -> %.3f ms (%s)%s", ", ".join(move.moved), move.cost,
+                     "RMSE not measured" if move.rmse is None else f"RMSE {move.rmse:.5f}", ", kept" if move.kept else "")
     macs = {layer.key: layer.macs for layer in builder.layers}
     costs = []
-    for step in result.steps:
+    for i, step in enumerate(result.steps):
         directory = builder.bundle(frozenset(step.float_layers))
-        costs.append({
+        row = {
             "size_bytes": bundle_bytes(directory),
             "float_macs": int(sum(macs[k] for k in {*step.float_layers, *builder.fixed})),
             "host_ms_per_frame": host_ms_per_frame(directory, frames),
-        })
-    chosen = builder.bundle(frozenset(result.float_layers))
-    return {"result": result, "contributions": contributions, "costs": costs, "directory": chosen,
-            "sqnr": layer_sqnr(builder, frames)}
+        }
+        if step_ms:
+            row["pi4_ms_estimated"] = step_ms[i]
+        costs.append(row)
+    directory = builder.bundle(frozenset(chosen_float))
+    return {"result": result, "contributions": contributions, "costs": costs, "directory": directory,
+            "float_layers": chosen_float, "rmse": rmse(frozenset(chosen_float)), "descent": descent,
+            "savings": savings, "estimated": estimated, "sqnr": layer_sqnr(builder, frames)}
 
 
-def quantize_stage(cfg: Config) -> None:
+def _costs(cost: BundleCosts, directories: list[Path]) -> list[float]:
+    values = [float(v) for v in cost(directories)]
+    if len(values) != len(directories) or not all(np.isfinite(values)):
+        raise StageError(f"the bundles' cost gave {values} for {len(directories)} bundles")
+    return values
+
+
+@contextlib.contextmanager
+def _no_cost(frames: FrameSet) -> Iterator[None]:
+    yield None
+
+
+def quantize_stage(cfg: Config, open_cost: CostOpener | None = None) -> None:
     """The DVC stage: fp32 bundle + collect frames → fp16 and int8 bundles (the INT8 layers kept float
-    chosen to meet the RMSE budget), sizes, the search report and sanity RMSEs."""
+    chosen to meet the RMSE budget, and with ``open_cost`` to lower the bundle's cost), sizes, the search
+    report and sanity RMSEs. ``quantize.cost`` pi4_estimated needs ``open_cost``."""
     import mlflow
 
     from edgedrive.train import shards
     from edgedrive.core import tracking
 
     q = cfg.quantize
+    if q.cost != "none" and open_cost is None:
+        raise StageError(f"quantize.cost {q.cost} needs the bundle's estimated cost: run the stage as "
+                         "edgedrive.evaluate.quantize_stage (pipeline/quantize.py), or set quantize.cost none")
     fp32 = bundle.bundle_dir(cfg.paths.onnx, "fp32")
     manifest = bundle.verify_bundle(fp32)
     frames, nav = shards.load_frames(cfg.paths.frames, with_nav=True)
@@ -468,7 +529,8 @@ def quantize_stage(cfg: Config) -> None:
     report_md = Path(cfg.paths.reports) / "quantize.md"
     with tracking.stage_run("quantize", cfg), tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
         builder = Int8Builder(fp32, Path(work), calibration, q)
-        found = search_int8(builder, search, q)
+        with (open_cost(search) if q.cost != "none" and open_cost is not None else _no_cost(search)) as cost:
+            found = search_int8(builder, search, q, cost)
         result: SearchResult = found["result"]
         for step in result.steps:
             log.info("search: %s float -> RMSE %.5f", step.added or "nothing", step.rmse)
@@ -500,22 +562,31 @@ def quantize_stage(cfg: Config) -> None:
             p: {name.removesuffix(".onnx"): m["files"][name]["bytes"] for name in bundle.FILES}
             for p, m in manifests.items()
         }
-        kept_float = {name: builder.nodes_of(name, [*builder.fixed, *result.float_layers]) for name in bundle.FILES}
+        float_layers: list[str] = found["float_layers"]
+        descent: DescentResult | None = found["descent"]
+        kept_float = {name: builder.nodes_of(name, [*builder.fixed, *float_layers]) for name in bundle.FILES}
         metrics = {
             "size_bytes": sizes,
             "rmse_vs_fp32_host": sanity,
             "rmse_label": SANITY_LABEL,
             "rmse_budget": q.rmse_budget,
             "int8_search": {
-                "rmse": result.rmse,
+                "rmse": found["rmse"],
                 "met_budget": result.met_budget,
+                "cost": q.cost,
+                "cost_label": COST_LABEL if descent is not None else "",
                 "fixed_float": builder.fixed,
-                "float_layers": result.float_layers,
+                "float_layers": float_layers,
+                "greedy": {"float_layers": result.float_layers, "rmse": result.rmse},
+                "descent": asdict(descent) if descent is not None else None,
+                "int8_alone_ms": found["savings"],
+                "estimated_ms": found["estimated"],
                 "layers": [asdict(layer) for layer in builder.layers],
                 "contributions": found["contributions"],
                 "sqnr_db": found["sqnr"],
                 "steps": [{**asdict(s), **c} for s, c in zip(result.steps, found["costs"])],
                 "bundles_measured": len(result.tried) + len(found["contributions"]),
+                "bundles_estimated": (1 + len(found["savings"]) + len(result.steps) + len(descent.moves)) if descent is not None else 0,
                 "search_frames": len(search.frames),
                 "search_episode_seeds": list(search_seeds),
             },
@@ -530,15 +601,19 @@ def quantize_stage(cfg: Config) -> None:
         }
         atomic.write_json(metrics_json, metrics)
         atomic.write_text(report_md, size_table(sizes) + "\n" + search_markdown(
-            builder.layers, found["contributions"], found["sqnr"], builder.fixed, result, found["costs"], q.rmse_budget))
+            builder.layers, found["contributions"], found["sqnr"], builder.fixed, result, found["costs"], q.rmse_budget,
+            found["savings"], descent, found["estimated"]))
         mlflow.log_metrics(
             {f"size_bytes_{model}_{p}": float(b) for p, per in sizes.items() for model, b in per.items()}
             | {f"host_rmse_{what}_{p}_{frames_}": v for p, per in sanity.items() for frames_, d in per.items() for what, v in d.items()}
-            | {"int8_search_rmse": result.rmse, "int8_float_layers": float(len(result.float_layers)),
+            | {"int8_search_rmse": found["rmse"], "int8_float_layers": float(len(float_layers)),
                "int8_bundles_measured": float(metrics["int8_search"]["bundles_measured"])}
         )
         mlflow.set_tags({"host_rmse": SANITY_LABEL, "activation_type": ACTIVATION_TYPE.name,
-                         "int8_float_layers": ", ".join(result.float_layers) or "none"})
+                         "int8_float_layers": ", ".join(float_layers) or "none", "int8_cost": q.cost})
+        if descent is not None:
+            mlflow.log_metrics({"int8_pi4_ms_estimated": descent.cost, "fp32_pi4_ms_estimated": found["estimated"]["fp32"],
+                                "int8_greedy_pi4_ms_estimated": descent.start_cost})
         mlflow.log_text(size_table(sizes), "table_5_3_sizes.md")
         mlflow.log_artifact(str(metrics_json))
         mlflow.log_artifact(str(report_md))

@@ -20,7 +20,6 @@ docs/reproducibility.md, "Telemetry"); the median keeps one odd call out of the 
 
 from __future__ import annotations
 
-import json
 import logging
 import tempfile
 from pathlib import Path
@@ -62,19 +61,6 @@ def checked_counts(counts: dict[str, dict], cost: EdgeCostConfig, precision: str
             "spread": max(s["spread"] for s in counts.values())}
 
 
-def read_timing_model(path: Path) -> tuple[TimingParams, dict, dict]:
-    """The fitted parameters, the band and the held-out error the pi4_timing stage wrote to ``path``."""
-    path = Path(path)
-    try:
-        result = json.loads(path.read_text())
-        params = TimingParams(**result["params"])
-        return params, result["band"], result["errors"]["held_out"]
-    except FileNotFoundError:
-        raise StageError(f"{path} is missing: the pi4_timing stage fits the timing model (dvc repro pi4_timing)") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise StageError(f"{path} is not a pi4_timing result: {exc}") from None
-
-
 def observation_bytes(image_shape: tuple[int, int], nav_dim: int) -> tuple[int, int]:
     """The sealed OBSERVATION's and ACTION's sizes on the PIL link (the protocol's own encoders)."""
     from edgedrive.edge import auth
@@ -89,50 +75,19 @@ def observation_bytes(image_shape: tuple[int, int], nav_dim: int) -> tuple[int, 
 def count_precisions(cfg: Config) -> dict:
     """Every precision's bundle counted and estimated, over frames evenly spread over the evaluation
     dataset, and the link's estimate."""
-    from edgedrive.pi import timed_runs
-    from edgedrive.pi.block_pricing import BlockPricer, PricingError, Target
-    from edgedrive.pi.rootfs import cache_root
-    from edgedrive.pi.timing_profile import TimingError, Uarch, build_timing_plugin
+    from edgedrive.pi.bundle_timing import BundleTimer, BundleTimingError
 
     cost = cfg.edge_cost
-    params, band, held_out = read_timing_model(Path(cfg.paths.timing_model))
     _, episodes = load_dataset(cfg.paths.dataset)
     pixels = np.concatenate([e["pixels"] for e in episodes])
     nav = np.concatenate([e["nav"] for e in episodes])
-    clock = cost.pi4.clock_ghz
     try:
-        counter = insn_count.setup_counter(cfg.edge, REPO_SRC)
-        guest = timed_runs.TimedGuest(counter, build_timing_plugin(cache_root()), Uarch.from_config(cost.pi4),
-                                      cfg.edge.qemu_cpu, REPO_SRC)
-        pricer = BlockPricer(Target(cost.pi4.mcpu, cost.pi4.mattr, cost.model.iterations))
-    except (insn_count.CountError, TimingError, PricingError) as exc:
-        raise StageError(f"the instruction counter or the timing plugin cannot run: {exc}") from None
-    report: dict = {"label": LABEL, "pi4_label": PI4_LABEL, "processes": cost.processes, "frames": cost.frames,
-                    "timing_frames": cost.timing_frames, "clock_ghz": clock, "timing_model": params.as_dict(),
-                    "band": band, "held_out": {k: held_out[k] for k in ("n", "mape", "worst_case", "worst_error")},
-                    "precisions": {}}
-    with tempfile.TemporaryDirectory(prefix="edge-count-") as tmp:
-        inputs = insn_count.write_inputs(Path(tmp) / "in.npz", pixels, nav, cost.frames)
-        timed_inputs = insn_count.write_inputs(Path(tmp) / "timed.npz", pixels, nav, cost.timing_frames)
-        image_shape = None
-        for precision in PRECISIONS:
-            bundle_dir = Path(cfg.paths.onnx) / precision
-            try:
-                counts = insn_count.count_bundle(counter.prefix, counter.rootfs, counter.plugin, bundle_dir, inputs,
-                                                 REPO_SRC, cost.frames, cost.processes)
-                regions = timed_runs.time_bundle(guest, bundle_dir, timed_inputs, cost.timing_frames)
-                activities = {name: timed_runs.price_region(r, pricer, cost.model.coverage) for name, r in regions.items()}
-            except (insn_count.CountError, TimingError, PricingError, ValueError) as exc:
-                raise StageError(f"counting or timing the {precision} bundle failed: {exc}") from None
-            figures = checked_counts(counts, cost, precision)
-            figures["pi4"] = pi4_estimate.bundle_estimate(activities, params, band, clock)
-            report["precisions"][precision] = figures
-            image_shape = tuple(bundle.read_bundle(bundle_dir)["image_shape"][:2])
-            ms = figures["pi4"]["inference"]["ms"]
-            log.info("%s: encoder %s + actor %s guest instructions per frame (spread %.3f %%); estimated Pi 4 %.2f ms "
-                     "(%.2f-%.2f)", precision, f"{counts['encoder']['median']:,.0f}", f"{counts['actor']['median']:,.0f}",
-                     100 * figures["spread"], ms["estimate"], ms["optimistic"], ms["pessimistic"])
-        report["link"] = link_figures(cfg, guest, pricer, params, band, image_shape)
+        with BundleTimer.open(cfg.edge, cost, Path(cfg.paths.timing_model), REPO_SRC, pixels, nav) as timer, \
+                tempfile.TemporaryDirectory(prefix="edge-count-") as tmp:
+            inputs = insn_count.write_inputs(Path(tmp) / "in.npz", pixels, nav, cost.frames)
+            report = _count_and_estimate(cfg, timer, inputs)
+    except BundleTimingError as exc:
+        raise StageError(str(exc)) from None
     fp32 = report["precisions"]["fp32"]
     report["ratios"] = {}
     for p in ("fp16", "int8"):
@@ -140,6 +95,34 @@ def count_precisions(cfg: Config) -> dict:
         report["ratios"][f"{p}_over_fp32_insns"] = r["insns_per_frame"] / fp32["insns_per_frame"]
         report["ratios"][f"{p}_over_fp32_pi4_ms"] = (r["pi4"]["inference"]["ms"]["estimate"]
                                                      / fp32["pi4"]["inference"]["ms"]["estimate"])
+    return report
+
+
+def _count_and_estimate(cfg: Config, timer, inputs: Path) -> dict:
+    cost, model = cfg.edge_cost, timer.model
+    counter = timer.guest.counter
+    report: dict = {"label": LABEL, "pi4_label": PI4_LABEL, "processes": cost.processes, "frames": cost.frames,
+                    "timing_frames": cost.timing_frames, "clock_ghz": cost.pi4.clock_ghz,
+                    "timing_model": model.params.as_dict(), "band": model.band,
+                    "held_out": {k: model.held_out[k] for k in ("n", "mape", "worst_case", "worst_error")},
+                    "precisions": {}}
+    image_shape = None
+    for precision in PRECISIONS:
+        bundle_dir = Path(cfg.paths.onnx) / precision
+        try:
+            counts = insn_count.count_bundle(counter.prefix, counter.rootfs, counter.plugin, bundle_dir, inputs,
+                                             REPO_SRC, cost.frames, cost.processes)
+        except (insn_count.CountError, ValueError) as exc:
+            raise StageError(f"counting the {precision} bundle failed: {exc}") from None
+        figures = checked_counts(counts, cost, precision)
+        figures["pi4"] = timer.estimate(bundle_dir)
+        report["precisions"][precision] = figures
+        image_shape = tuple(bundle.read_bundle(bundle_dir)["image_shape"][:2])
+        ms = figures["pi4"]["inference"]["ms"]
+        log.info("%s: encoder %s + actor %s guest instructions per frame (spread %.3f %%); estimated Pi 4 %.2f ms "
+                 "(%.2f-%.2f)", precision, f"{counts['encoder']['median']:,.0f}", f"{counts['actor']['median']:,.0f}",
+                 100 * figures["spread"], ms["estimate"], ms["optimistic"], ms["pessimistic"])
+    report["link"] = link_figures(cfg, timer.guest, timer.pricer, model.params, model.band, image_shape)
     return report
 
 

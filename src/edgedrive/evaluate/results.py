@@ -111,12 +111,18 @@ def int8_search(root: Path) -> str:
     fixed = s["fixed_float"]
     layer = lambda k: f"`{k.split(':', 1)[1]}` ({k.split(':', 1)[0].removesuffix('.onnx')})"  # noqa: E731
     chosen = ", ".join(layer(k) for k in kept) if kept else "none"
-    return "\n".join([
-        f"**INT8 mixed precision** (`metrics/quantize.json`, `reports/quantize.md`): budget {q['rmse_budget']:g} on "
-        f"{s['search_frames']:,} search frames; {len(s['layers'])} quantizable layers, {s['bundles_measured']} bundles "
-        f"measured. Kept float by the search: {chosen}; always float: {', '.join(layer(k) for k in fixed) or 'none'}. "
-        f"Search-frame RMSE {s['rmse']:.5f} (all INT8: {s['steps'][0]['rmse']:.5f}).",
-    ])
+    text = (f"**INT8 mixed precision** (`metrics/quantize.json`, `reports/quantize.md`): budget {q['rmse_budget']:g} on "
+            f"{s['search_frames']:,} search frames; {len(s['layers'])} quantizable layers, {s['bundles_measured']} bundles "
+            f"measured. Kept float: {chosen}; always float: {', '.join(layer(k) for k in fixed) or 'none'}. "
+            f"Search-frame RMSE {s['rmse']:.5f} (all INT8: {s['steps'][0]['rmse']:.5f}).")
+    descent, est = s.get("descent"), s.get("estimated_ms", {})
+    if descent:
+        by_cost = [k for k in kept if k not in s["greedy"]["float_layers"]]
+        text += (f" Weighed by estimated Pi 4 time ({s['bundles_estimated']} bundles estimated): the RMSE budget alone "
+                 f"kept {len(s['greedy']['float_layers'])} float, the cost {len(by_cost)} more; estimated Pi 4 ms per "
+                 f"inference on the search frames: fp32 {est['fp32']:.2f}, all INT8 {est['all_int8']:.2f}, chosen "
+                 f"{descent['cost']:.2f} ({descent['cost'] / est['fp32']:.2f}x fp32).")
+    return text
 
 
 def rmse(root: Path) -> str:

@@ -55,7 +55,7 @@ FORMATS = {"completed": "{:.0f}", "collisions": "{:.0f}", "int8_rmse": "{:.5f}",
            "distance_ratio": "{:.4f}", "gates_passed": "{:.0f}"}
 SEED_STAGES = {
     "generate_dataset": "edgedrive.deploy.dataset:generate_dataset_stage",
-    "quantize": "edgedrive.deploy.quantize:quantize_stage",
+    "quantize": "edgedrive.evaluate.quantize_stage:quantize_stage",
     "edge_eval": "edgedrive.evaluate.edge_eval:edge_eval_stage",
     "pil": "edgedrive.evaluate.pil:pil_stage",
     "gate": "edgedrive.evaluate.gate_stage:study_gate_stage",
