@@ -124,18 +124,19 @@ def _flock(path: Path, mode: int):
 def smoke_built(tmp_path_factory) -> Path:
     """The smoke pipeline, reproduced once per test session for every test process: the first process
     to ask builds it under a file lock, the other waits and shares it (a failed build is recorded, so the
-    other fails at once with the same message instead of building again).
-
-    Tests that only read files no test rewrites (bundles, datasets, the main stages' metrics), or copy the
-    repository with :func:`copy_smoke_repo`, take this fixture and run in either process. Tests that
-    run DVC or a stage inside the repository take ``smoke_repo``."""
+    other fails at once with the same message instead of building again). What this returns is a copy
+    taken as the build finished, which no test runs DVC or a stage in: the tests that read it or copy it
+    (:func:`copy_smoke_repo`) take this fixture and run in either process, at any time, without waiting
+    for the tests that change the repository (``smoke_repo``, the built one itself)."""
     root = _shared_root(tmp_path_factory)
-    repo, done, failed = root / "smoke-repo", root / "smoke-repo.done", root / "smoke-repo.failed"
+    repo, snapshot = root / "smoke-repo", root / "smoke-built"
+    done, failed = root / "smoke-repo.done", root / "smoke-repo.failed"
     with _flock(root / "smoke-repo.build.lock", fcntl.LOCK_EX):
         if failed.exists():
             raise AssertionError(failed.read_text())
         if not done.exists():
             shutil.rmtree(repo, ignore_errors=True)
+            shutil.rmtree(snapshot, ignore_errors=True)
             make_smoke_repo(repo)
             # 40 min: on a machine's first run, edge_eval also builds the emulated Pi's root filesystem
             # (packages installed under qemu), beside the edge image's build in the other test process;
@@ -144,33 +145,23 @@ def smoke_built(tmp_path_factory) -> Path:
             if proc.returncode != 0:
                 failed.write_text("the smoke pipeline failed:\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
                 raise AssertionError(failed.read_text())
+            shutil.copytree(repo, snapshot)  # 16 MB (2026-12-25): the readers' copy, before any test runs in repo
             done.touch()
-    return repo
+    return snapshot
 
 
 @pytest.fixture(scope="session")
 def smoke_repo(smoke_built) -> Path:
-    """The reproduced smoke pipeline, for tests that run DVC or a stage inside it. They run in one
-    process, one after another (pytest_collection_modifyitems), and each holds the repository's
-    exclusive lock while it runs, so no :func:`copy_smoke_repo` copies it half-written."""
-    return smoke_built
-
-
-@pytest.fixture(autouse=True)
-def _smoke_repo_exclusive(request):
-    if "smoke_repo" not in request.fixturenames:
-        yield
-        return
-    root = _shared_root(request.getfixturevalue("tmp_path_factory"))
-    with _flock(root / "smoke-repo.rw.lock", fcntl.LOCK_EX):
-        yield
+    """The reproduced smoke pipeline itself, for tests that run DVC or a stage inside it: they run in one
+    process, one after another (pytest_collection_modifyitems). The readers have their own copy
+    (``smoke_built``), so nothing they see changes while these run. Its MLflow store's artifact folder is
+    its own ``mlruns/`` (the copy's store names that folder too: MLflow records it absolute)."""
+    return smoke_built.parent / "smoke-repo"
 
 
 def copy_smoke_repo(built: Path, dest: Path, **copytree_args) -> Path:
-    """A private copy of the reproduced smoke pipeline (``smoke_built``), taken while no test runs inside
-    it (the shared lock against ``smoke_repo``'s exclusive one)."""
-    with _flock(built.parent / "smoke-repo.rw.lock", fcntl.LOCK_SH):
-        shutil.copytree(built, dest, **copytree_args)
+    """A private copy of the reproduced smoke pipeline (``smoke_built``)."""
+    shutil.copytree(built, dest, **copytree_args)
     return dest
 
 
