@@ -360,6 +360,69 @@ def test_killed_process_leaves_no_mounts_on_the_host(pi):
     assert str(pi.rootfs) not in Path("/proc/self/mounts").read_text()
 
 
+def _state(pid: int) -> str:
+    """A process's state letter ('Z' a zombie, which runs nothing), or 'gone'."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return "gone"
+
+
+def _killed_parent_leaves_no_guest(parent_code: str, timeout_s: float = 120) -> None:
+    """Run ``parent_code`` in a host Python that prints the pid of the process it started and then
+    sleeps; SIGKILL that parent (nothing of it can clean up) and check the child ends with it."""
+    import signal
+    import subprocess
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", parent_code], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONPATH": str(SRC)})
+    try:
+        child = int(parent.stdout.readline())
+        assert _state(child) in "RSD", f"the child {child} did not start: {_state(child)}"
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=timeout_s)
+        deadline = time.monotonic() + 10
+        while _state(child) not in ("Z", "gone") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _state(child) in ("Z", "gone"), f"process {child} outlived the stage that started it"
+    finally:
+        parent.kill()
+
+
+def test_bound_to_caller_prefixes_the_parent_death_signal():
+    from edgedrive.pi.lifetime import LifetimeError, bound_to_caller
+
+    cmd = bound_to_caller(["qemu-aarch64", "-cpu", "cortex-a72", "prog"])
+    assert Path(cmd[0]).name == "setpriv" and cmd[1:] == ["--pdeathsig", "KILL", "--", "qemu-aarch64", "-cpu",
+                                                           "cortex-a72", "prog"]
+    with pytest.raises(LifetimeError, match="no-such-setpriv .*not on PATH"):
+        bound_to_caller(["true"], setpriv="no-such-setpriv")
+
+
+def test_a_host_process_bound_to_its_caller_dies_with_a_killed_caller():
+    _killed_parent_leaves_no_guest(
+        "import subprocess, time\n"
+        "from edgedrive.pi.lifetime import bound_to_caller\n"
+        "p = subprocess.Popen(bound_to_caller(['sleep', '300']))\n"
+        "print(p.pid, flush=True); time.sleep(300)\n")
+
+
+@pytest.mark.slow
+def test_a_guest_dies_with_a_killed_stage(pi):
+    # what a killed edge_eval or pil left behind before: the emulated Python under PID 1, for ever
+    _killed_parent_leaves_no_guest(
+        "import time\n"
+        "from edgedrive.core.compose import compose_params\n"
+        "from edgedrive.core.config import from_dict\n"
+        "from edgedrive.pi.emulator import EmulatedPi\n"
+        "from pathlib import Path\n"
+        f"pi = EmulatedPi(from_dict(compose_params()).edge, Path({str(SRC)!r}))\n"
+        "proc = pi.popen(['-c', 'import time; print(1, flush=True); time.sleep(300)'])\n"
+        "assert proc.stdout.readline().strip() == '1'\n"
+        "print(proc.pid, flush=True); time.sleep(300)\n")
+
+
 def test_stamp_round_trip_and_apt_caches_dropped(tmp_path):
     """write_stamp / read_stamp agree on the recipe; drop_apt_caches removes downloads and lists, not
     apt's lock files or its directories."""

@@ -482,7 +482,7 @@ def search_int8(builder: Int8Builder, frames: FrameSet, q: QuantizeConfig, cost:
         costs.append(row)
     directory = builder.bundle(frozenset(chosen_float))
     return {"result": result, "contributions": contributions, "costs": costs, "directory": directory,
-            "float_layers": chosen_float, "rmse": rmse(frozenset(chosen_float)), "descent": descent,
+            "float_layers": chosen_float, "rmse": descent.rmse if descent is not None else result.rmse, "descent": descent,
             "savings": savings, "estimated": estimated, "sqnr": layer_sqnr(builder, frames)}
 
 
@@ -529,7 +529,7 @@ def quantize_stage(cfg: Config, open_cost: CostOpener | None = None) -> None:
     report_md = Path(cfg.paths.reports) / "quantize.md"
     with tracking.stage_run("quantize", cfg), tempfile.TemporaryDirectory(prefix="edgedrive-quant-") as work:
         builder = Int8Builder(fp32, Path(work), calibration, q)
-        with (open_cost(search) if q.cost != "none" and open_cost is not None else _no_cost(search)) as cost:
+        with (_no_cost(search) if open_cost is None or q.cost == "none" else open_cost(search)) as cost:
             found = search_int8(builder, search, q, cost)
         result: SearchResult = found["result"]
         for step in result.steps:

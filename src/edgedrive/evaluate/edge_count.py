@@ -99,6 +99,8 @@ def count_precisions(cfg: Config) -> dict:
 
 
 def _count_and_estimate(cfg: Config, timer, inputs: Path) -> dict:
+    from edgedrive.pi.bundle_timing import BundleTimingError
+
     cost, model = cfg.edge_cost, timer.model
     counter = timer.guest.counter
     report: dict = {"label": LABEL, "pi4_label": PI4_LABEL, "processes": cost.processes, "frames": cost.frames,
@@ -115,7 +117,10 @@ def _count_and_estimate(cfg: Config, timer, inputs: Path) -> dict:
         except (insn_count.CountError, ValueError) as exc:
             raise StageError(f"counting the {precision} bundle failed: {exc}") from None
         figures = checked_counts(counts, cost, precision)
-        figures["pi4"] = timer.estimate(bundle_dir)
+        try:
+            figures["pi4"] = timer.estimate(bundle_dir)
+        except BundleTimingError as exc:
+            raise StageError(f"estimating the {precision} bundle failed: {exc}") from None
         report["precisions"][precision] = figures
         image_shape = tuple(bundle.read_bundle(bundle_dir)["image_shape"][:2])
         ms = figures["pi4"]["inference"]["ms"]

@@ -26,13 +26,8 @@ def quantize_stage(cfg: Config) -> None:
         try:
             with BundleTimer.open(cfg.edge, cfg.edge_cost, Path(cfg.paths.timing_model), SRC_DIR, frames.frames,
                                   frames.nav) as timer:
-                def cost(directories: list[Path]) -> list[float]:
-                    try:
-                        return timer.inference_ms_many(directories)
-                    except BundleTimingError as exc:
-                        raise StageError(str(exc)) from None
-                yield cost
-        except BundleTimingError as exc:
+                yield timer.inference_ms_many
+        except BundleTimingError as exc:  # opening the timer, or timing a pass of candidates inside the search
             raise StageError(str(exc)) from None
 
     quantize.quantize_stage(cfg, open_cost)

@@ -86,26 +86,24 @@ class BundleTimer:
         milliseconds with the band, cycles, the terms and the activity (:func:`pi4_estimate.bundle_estimate`)."""
         try:
             regions = timed_runs.time_bundle(self.guest, Path(bundle), self.inputs, self.cost.timing_frames)
-            activities = {name: timed_runs.price_region(r, self.pricer, self.cost.model.coverage)
-                          for name, r in regions.items()}
+            return self._estimate(regions)
         except (TimingError, PricingError, ValueError) as exc:
             raise BundleTimingError(f"timing the bundle in {bundle} failed: {exc}") from None
-        return pi4_estimate.bundle_estimate(activities, self.model.params, self.model.band, self.cost.pi4.clock_ghz)
 
     def estimate_many(self, bundles: list[Path]) -> list[dict]:
         """Each bundle's estimate as :meth:`estimate` gives it, all timed in one guest process
         (:func:`timed_runs.time_bundles`): many candidates for the price of one process start."""
         try:
             timed = timed_runs.time_bundles(self.guest, [Path(b) for b in bundles], self.inputs, self.cost.timing_frames)
-            out = []
-            for regions in timed:
-                activities = {name: timed_runs.price_region(r, self.pricer, self.cost.model.coverage)
-                              for name, r in regions.items()}
-                out.append(pi4_estimate.bundle_estimate(activities, self.model.params, self.model.band,
-                                                        self.cost.pi4.clock_ghz))
+            return [self._estimate(regions) for regions in timed]
         except (TimingError, PricingError, ValueError) as exc:
             raise BundleTimingError(f"timing {len(bundles)} bundles in one guest failed: {exc}") from None
-        return out
+
+    def _estimate(self, regions: dict) -> dict:
+        """One bundle's timed regions (encoder, actor) priced by llvm-mca and turned into its estimate."""
+        activities = {name: timed_runs.price_region(r, self.pricer, self.cost.model.coverage)
+                      for name, r in regions.items()}
+        return pi4_estimate.bundle_estimate(activities, self.model.params, self.model.band, self.cost.pi4.clock_ghz)
 
     def inference_ms_many(self, bundles: list[Path]) -> list[float]:
         """:meth:`inference_ms` of each bundle, all in one guest process."""

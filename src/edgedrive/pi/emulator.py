@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from edgedrive.core.config import EdgeConfig
+from edgedrive.pi.lifetime import bound_to_caller
 from edgedrive.pi.rootfs import (
     BINFMT_DIR,
     CHECK_SCRIPT,
@@ -134,11 +135,13 @@ class EmulatedPi:
     def popen(self, argv: Sequence[str], binds: Binds = None, env: Mapping[str, str] | None = None,
               **kwargs: Any) -> subprocess.Popen:
         """Start it; stdout and stderr are text pipes unless given. ``terminate()`` reaches the guest
-        process itself (every wrapper execs), and the mounts go with it."""
+        process itself (every wrapper execs), and the mounts go with it; it is killed when the thread
+        that started it ends (:func:`~edgedrive.pi.lifetime.bound_to_caller`)."""
         kwargs.setdefault("stdout", subprocess.PIPE)
         kwargs.setdefault("stderr", subprocess.PIPE)
         kwargs.setdefault("text", True)
-        return subprocess.Popen(self.command(argv, binds, env, program=kwargs.pop("program", None)), **kwargs)
+        return subprocess.Popen(bound_to_caller(self.command(argv, binds, env, program=kwargs.pop("program", None))),
+                                **kwargs)
 
     def run(self, argv: Sequence[str], binds: Binds = None, env: Mapping[str, str] | None = None,
             **kwargs: Any) -> subprocess.CompletedProcess:
@@ -147,7 +150,8 @@ class EmulatedPi:
             kwargs.setdefault("capture_output", True)
         kwargs.setdefault("text", True)
         kwargs.setdefault("stdin", subprocess.DEVNULL)
-        return subprocess.run(self.command(argv, binds, env, program=kwargs.pop("program", None)), **kwargs)
+        return subprocess.run(bound_to_caller(self.command(argv, binds, env, program=kwargs.pop("program", None))),
+                              **kwargs)
 
     def check(self) -> dict[str, Any]:
         """Machine, CPU part, package versions and import times seen inside (times are emulated)."""

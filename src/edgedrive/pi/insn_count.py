@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 from edgedrive.core.source import SRC_DIR
+from edgedrive.pi.lifetime import bound_to_caller
 
 if TYPE_CHECKING:
     from edgedrive.core.config import EdgeConfig
@@ -243,8 +244,8 @@ def run_guest(prefix: Path, rootfs: Path, plugin: Path | None, argv: Sequence[st
         cmd = [qemu_path, "-L", str(prefix), "-cpu", cpu, *plugin_args, "-0", argv[0], str(program), *argv[1:]]
         start = time.perf_counter()
         try:
-            done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout,
-                                  cwd=cwd or tmp)
+            done = subprocess.run(bound_to_caller(cmd), env=dict(env), capture_output=True, text=True,
+                                  timeout=timeout, cwd=cwd or tmp)
         except subprocess.TimeoutExpired:
             raise CountError(f"the counted guest program did not finish in {timeout:.0f} s: {list(argv)}") from None
         seconds = time.perf_counter() - start

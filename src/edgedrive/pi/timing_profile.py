@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edgedrive.pi import insn_count
+from edgedrive.pi.lifetime import bound_to_caller
 
 TIMING_PLUGIN_SOURCE = Path(__file__).with_name("timing_plugin.c")
 UARCH_HEADER = Path(__file__).with_name("pi4_uarch.h")
@@ -260,7 +261,8 @@ def _timed_output(counter: insn_count.Counter, plugin: Path, uarch: Uarch, argv:
         if wrap is not None:
             cmd = wrap(cmd)
         try:
-            done = subprocess.run(cmd, env=dict(env), capture_output=True, text=True, timeout=timeout, cwd=tmp)
+            done = subprocess.run(bound_to_caller(cmd), env=dict(env), capture_output=True, text=True,
+                                  timeout=timeout, cwd=tmp)
         except subprocess.TimeoutExpired:
             raise TimingError(f"the timed guest program did not finish in {timeout:.0f} s: {list(argv)}") from None
         if done.returncode != 0:
