@@ -590,7 +590,8 @@ def test_a_fast_edge_steers_every_tick_with_the_answer_to_that_tick():
     np.testing.assert_array_equal(env.applied, [action_for(k + 1) for k in range(8)])
     s = episode.summary
     assert s["deadline_misses"] == s["safe_steps"] == s["stale_replies"] == 0 and s["blind_distance_m"] == 0
-    assert np.isnan(s["first_safe_after_s"]) and len(episode.arrays["round_trip_s"]) == 8
+    assert np.isnan(s["first_safe_after_s"]) and len(episode.timings["round_trip"]) == 8
+    assert "round_trip_s" not in episode.arrays  # measured: kept apart from the episode's data
 
 
 def test_a_stalled_edge_gets_the_safe_action_then_drives_again():

@@ -1,6 +1,8 @@
 """The generate_dataset stage: the fp32 agent (ONNX, host onnxruntime) drives the evaluation episodes;
-per step the frame, nav, predicted mean, sampled action and host inference latency are kept (the
-reference every quantized model is compared against), per episode the thesis's Table 5.6 row."""
+per step the frame, nav, predicted mean and sampled action are kept (the reference every quantized model
+is compared against), per episode the thesis's Table 5.6 row. What the wall clock measured, the host
+inference latency per step and each episode's wall time, goes to the stage's metrics file only, in the
+rows labelled ``timing_label: host``."""
 
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ from edgedrive.core.stage import StageError
 log = logging.getLogger(__name__)
 
 INDEX = "episodes.json"
+TIMING_LABEL = "host"
+"""Whose clock the metrics rows' timings (``inference_ms``, ``wall_time_s``) are: the host's wall time."""
 TABLE_56 = ["sim_time_s", "reward", "distance_m", "inference_ms", "speed_kmh", "completed", "mean_abs_offset_m"]
 
 
@@ -138,7 +142,8 @@ def generate_dataset_stage(cfg: Config) -> None:
                 entry = write_episode(tmp, ep, episode) | specs[ep].record()
                 entry["sha256"] = sha256_file(tmp / entry["file"])
                 entries.append(entry)
-                row = {"episode": ep, **specs[ep].record(), **episode.summary}
+                row = {"episode": ep, **specs[ep].record(), **episode.summary, **episode.timing_summary(),
+                       "timing_label": TIMING_LABEL}
                 rows.append(row)
                 mlflow.log_metrics(
                     {f"episode/{k}": float(v) for k, v in row.items() if isinstance(v, (int, float))}, step=ep

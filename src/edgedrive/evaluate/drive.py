@@ -68,7 +68,7 @@ def _drive(cfg, args) -> int:
         raise FileNotFoundError(f"no bundle at {bundle_dir} (run dvc repro, or pass --bundle)")
     rows = []
     for ep, episode in bundle_episodes(cfg.env, bundle_dir, cfg.dataset.sigma, seed, specs, keep_frames=False):
-        row = {"episode": ep, **specs[ep].record(), **episode.summary}
+        row = {"episode": ep, **specs[ep].record(), **episode.summary, **episode.timing_summary()}
         rows.append(row)
         print(f"episode {ep}: {row['track']}, {row['other_vehicles']} other vehicles, seed {row['seed']}: "
               f"{row['outcome']} at {row['distance_m']:.1f} m, lane offset {row['mean_abs_offset_m']:.3f} m, "

@@ -129,7 +129,7 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int, *, safe_after_
         return EdgeLost(f"{getattr(client, 'name', 'edge node')} lost{when}: no answer for {silent_s:.1f} s "
                         f"(pil.abort_after_s = {abort_after_s:g})", steps, summary)
 
-    tick = last_fresh = clock()
+    tick = last_fresh = started = clock()
     k, done = 0, False
     try:
         while not done:
@@ -173,8 +173,8 @@ def drive_realtime(env, client: EdgeClient, hz: float, seed: int, *, safe_after_
     except EdgeDead as exc:
         raise EpisodeAborted(str(exc), len(record.rewards)) from exc
     summary = {**record.summary(env, info), **tally.summary(len(record.rewards), round_trips)}
-    return Episode({"reward": np.asarray(record.rewards, np.float32), "round_trip_s": np.asarray(round_trips, np.float64)},
-                   summary)
+    return Episode({"reward": np.asarray(record.rewards, np.float32)}, summary,
+                   {"round_trip": np.asarray(round_trips, np.float64)}, clock() - started)
 
 
 TABLE_57 = ["sim_time_s", "reward", "distance_m", "loop_ms", "comm_ms", "edge_compute_ms", "serialise_ms", "speed_kmh", "completed"]
@@ -227,10 +227,9 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
                 finally:
                     if timer is not None:
                         timer.cancel()
-                rows.append({"episode": ep, **spec.record(), **episode.summary})
-                for key, values in episode.arrays.items():
-                    if key.endswith("_s"):
-                        timings.setdefault(key[:-2], []).append(values)
+                rows.append({"episode": ep, **spec.record(), **episode.summary, **episode.timing_summary()})
+                for key, values in episode.timings.items():
+                    timings.setdefault(key, []).append(values)
                 log.info("PIL episode %d: %s", ep, {k: rows[-1][k] for k in ("distance_m", "reward", "outcome")})
             stalls = node.stalls
     env.close()

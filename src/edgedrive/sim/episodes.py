@@ -90,10 +90,20 @@ def training_specs(env: EnvConfig, first_seed: int, episodes: int) -> list[Episo
 
 @dataclass
 class Episode:
-    """One episode: per-step arrays and the summary row."""
+    """One episode: its data, the per-step arrays and the summary row (the same for the same seed and
+    params when the policy is), apart from what the wall clock measured while it was driven: the
+    policy's timings in seconds per step by name (e.g. ``inference``) and the episode's wall time."""
 
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     summary: dict[str, float | int | str] = field(default_factory=dict)
+    timings: dict[str, np.ndarray] = field(default_factory=dict)
+    wall_time_s: float = float("nan")
+
+    def timing_summary(self) -> dict[str, float]:
+        """The measured columns of the episode's row, wall time on the clock of the process that drove
+        it: ``wall_time_s`` and each timing's mean per step in ms (``<name>_ms``; NaN for no steps)."""
+        means = {f"{k}_ms": float(np.mean(v) * 1e3) if len(v) else float("nan") for k, v in self.timings.items()}
+        return {"wall_time_s": self.wall_time_s, **means}
 
 
 def episode_summary(env: DriveEnv, info: dict, rewards: list, speeds: list, offsets: list) -> dict:
@@ -161,15 +171,10 @@ def drive_episode(env: DriveEnv, policy: Policy, seed: int, keep_frames: bool, o
         "mean": np.asarray(means, np.float32),
         "action": np.asarray(actions, np.float32),
         "reward": np.asarray(record.rewards, np.float32),
-        **{f"{k}_s": np.asarray(v, np.float64) for k, v in timings.items()},
     }
     if keep_frames:
         arrays["pixels"] = np.asarray(pixels, np.uint8)
-    summary = record.summary(env, info)
-    summary["wall_time_s"] = wall
-    for key, values in timings.items():
-        summary[f"{key}_ms"] = float(np.mean(values) * 1e3)
-    return Episode(arrays, summary)
+    return Episode(arrays, record.summary(env, info), {k: np.asarray(v, np.float64) for k, v in timings.items()}, wall)
 
 
 def table_means(rows: list[dict], keys: list[str]) -> dict[str, float]:
