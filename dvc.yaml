@@ -272,6 +272,7 @@ stages:
       - src/edgedrive/evaluate/pil_client.py
       - src/edgedrive/evaluate/edge_node.py
       - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/deploy/dataset.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
       - src/edgedrive/pi/rootfs.py
@@ -282,7 +283,7 @@ stages:
       - ${paths.onnx}/fp32
       - ${paths.onnx}/fp16
       - ${paths.onnx}/int8
-      - ${paths.metrics}/generate_dataset.json
+      - ${paths.dataset}
     params:
       - env
       - edge.runtime
@@ -321,6 +322,7 @@ stages:
       - src/edgedrive/evaluate/pil_client.py
       - src/edgedrive/evaluate/edge_node.py
       - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/deploy/dataset.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
       - src/edgedrive/pi/rootfs.py
@@ -331,7 +333,7 @@ stages:
       - ${paths.onnx}/fp32
       - ${paths.onnx}/fp16
       - ${paths.onnx}/int8
-      - ${paths.metrics}/generate_dataset.json
+      - ${paths.dataset}
       - ${paths.metrics}/pil.json
     params:
       - env

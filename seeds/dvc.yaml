@@ -204,6 +204,7 @@ stages:
         - src/edgedrive/sim
         - src/edgedrive/deploy/export.py
         - src/edgedrive/deploy/bundle.py
+        - src/edgedrive/deploy/dataset.py
         - src/edgedrive/evaluate/pil.py
         - src/edgedrive/evaluate/pil_client.py
         - src/edgedrive/evaluate/edge_node.py
@@ -215,7 +216,7 @@ stages:
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.seeds}/${item}/model/onnx/fp16
         - ${paths.seeds}/${item}/model/onnx/int8
-        - ${paths.seeds}/${item}/metrics/generate_dataset.json
+        - ${paths.seeds}/${item}/data/eval
       params:
         - env
         - edge.runtime

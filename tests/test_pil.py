@@ -114,7 +114,6 @@ def test_pil_stage_exits_nonzero_when_the_edge_is_unreachable(smoke_built, tmp_p
         params["paths"][key] = str(smoke_built / rel)
     params["paths"]["metrics"] = str(tmp_path / "metrics")
     (tmp_path / "metrics").mkdir()
-    (tmp_path / "metrics/generate_dataset.json").write_text((smoke_built / "metrics/generate_dataset.json").read_text())
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
     proc = _run([sys.executable, str(Path(__file__).resolve().parents[1] / "pipeline/pil.py")], cwd=tmp_path, env=env, timeout=120)

@@ -21,7 +21,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from edgedrive.deploy import bundle
+from edgedrive.deploy import bundle, dataset
 from edgedrive.pi import containers, emulator, rootfs
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import flatten, from_dict
@@ -760,17 +760,24 @@ def test_the_key_path_may_be_logged_never_the_key(tmp_path):
 
 
 # ---- run_pil against a fake remote edge ------------------------------------------------------------
+def _host_dataset(tmp_path: Path, rows: list[dict]) -> str:
+    """An evaluation dataset's index holding just the host's episode rows (what run_pil reads of it)."""
+    directory = tmp_path / "data" / "eval"
+    directory.mkdir(parents=True)
+    (directory / dataset.INDEX).write_text(json.dumps({"format": dataset.INDEX_FORMAT, "episodes": rows}))
+    return str(directory)
+
+
 def _pil_cfg(tmp_path: Path, port: int, **pil):
     onnx = tmp_path / "onnx"
     _trivial_bundle(onnx / "int8")
     (tmp_path / "metrics").mkdir()
-    (tmp_path / "metrics" / "generate_dataset.json").write_text(
-        json.dumps({"episodes": [{"distance_m": 100.0, "reward": 10.0}] * 3}))
+    host = _host_dataset(tmp_path, [{"distance_m": 100.0, "reward": 10.0}] * 3)
     key_file = auth.create_key_file(tmp_path / "keys" / "pil.key")
     cfg = from_dict(copy.deepcopy(_smoke()))
     return dataclasses.replace(
         cfg,
-        paths=dataclasses.replace(cfg.paths, onnx=str(onnx), metrics=str(tmp_path / "metrics")),
+        paths=dataclasses.replace(cfg.paths, onnx=str(onnx), metrics=str(tmp_path / "metrics"), dataset=host),
         edge=dataclasses.replace(cfg.edge, runtime="remote", host="127.0.0.1", port=port, key_file=str(key_file),
                                  reply_timeout_s=5.0, connect_timeout_s=5.0),
         pil=dataclasses.replace(cfg.pil, **{"mode": "realtime", "realtime_hz": 20.0, "episodes": 1, **pil}),
@@ -949,13 +956,13 @@ def test_stall_trial_against_the_real_server(tmp_path):
 
     _lane_keeper_bundle(tmp_path / "onnx" / "int8")
     (tmp_path / "metrics").mkdir()
-    (tmp_path / "metrics" / "generate_dataset.json").write_text(json.dumps({"episodes": [{"distance_m": 1.0, "reward": 1.0}]}))
+    host = _host_dataset(tmp_path, [{"distance_m": 1.0, "reward": 1.0}])
     cfg = from_dict(copy.deepcopy(_smoke()))
     cfg = dataclasses.replace(
         cfg,
         # a wide speed band: full braking for a few extra steps (a loaded host) must not end the episode
         env=dataclasses.replace(cfg.env, max_steps=25, min_speed_kmh=2.0),
-        paths=dataclasses.replace(cfg.paths, onnx=str(tmp_path / "onnx"), metrics=str(tmp_path / "metrics")),
+        paths=dataclasses.replace(cfg.paths, onnx=str(tmp_path / "onnx"), metrics=str(tmp_path / "metrics"), dataset=host),
         edge=dataclasses.replace(cfg.edge, runtime="host", port=0, connect_timeout_s=60.0,
                                  key_file=str(auth.create_key_file(tmp_path / "keys" / "pil.key"))),
         pil=dataclasses.replace(cfg.pil, deterministic=True, stall_rate_hz=5.0, stall_after_s=1.0, stall_s=0.7,

@@ -1,8 +1,12 @@
 """The generate_dataset stage: the fp32 agent (ONNX, host onnxruntime) drives the evaluation episodes;
 per step the frame, nav, predicted mean and sampled action are kept (the reference every quantized model
-is compared against), per episode the thesis's Table 5.6 row. What the wall clock measured, the host
-inference latency per step and each episode's wall time, goes to the stage's metrics file only, in the
-rows labelled ``timing_label: host``."""
+is compared against), per episode the thesis's Table 5.6 row.
+
+The dataset (``paths.dataset``: one .npz per episode and the index) holds only data, the same bytes for
+the same bundle, params and seed: each episode's spec and driving summary are in the index (the host
+table the PIL compares against, :func:`host_rows`). What the wall clock measured, the host inference
+latency per step and each episode's wall time, goes to the stage's metrics file only, in the rows
+labelled ``timing_label: host``."""
 
 from __future__ import annotations
 
@@ -26,6 +30,8 @@ from edgedrive.core.stage import StageError
 log = logging.getLogger(__name__)
 
 INDEX = "episodes.json"
+INDEX_FORMAT = "edgedrive.eval-dataset/2"
+"""/2: each episode's entry carries its spec and driving summary; no timings in the index or the files."""
 TIMING_LABEL = "host"
 """Whose clock the metrics rows' timings (``inference_ms``, ``wall_time_s``) are: the host's wall time."""
 TABLE_56 = ["sim_time_s", "reward", "distance_m", "inference_ms", "speed_kmh", "completed", "mean_abs_offset_m"]
@@ -102,10 +108,31 @@ def set_summaries(rows: list[dict]) -> dict[str, dict]:
 
 
 def write_episode(directory: Path, index: int, episode: Episode) -> dict:
+    """Write the episode's arrays; its index entry's file fields (name and sha256)."""
+    from edgedrive.core.hashing import sha256_file
+
     name = f"episode-{index:03d}.npz"
     with atomic.target(directory / name, suffix=".npz") as tmp:
         np.savez_compressed(tmp, **episode.arrays)
-    return {"file": name, "steps": int(episode.summary["steps"])}
+    return {"file": name, "sha256": sha256_file(directory / name)}
+
+
+def read_index(directory: str | Path) -> tuple[Path, dict]:
+    """The dataset's index (its path, its content)."""
+    index_path = Path(directory) / INDEX
+    if not index_path.is_file():
+        raise FileNotFoundError(f"evaluation dataset not found: {index_path} (run the generate_dataset stage)")
+    return index_path, json.loads(index_path.read_text())
+
+
+def host_rows(directory: str | Path) -> list[dict]:
+    """The host's episode table from the dataset's index, in order: per episode its index, spec and
+    driving summary (nothing measured: the timings are in generate_dataset's metrics)."""
+    index_path, index = read_index(directory)
+    rows = [{k: v for k, v in entry.items() if k not in ("file", "sha256")} for entry in index["episodes"]]
+    if any("distance_m" not in r for r in rows):
+        raise StageError(f"{index_path} is an older dataset without the episodes' summaries: run generate_dataset again")
+    return rows
 
 
 def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray]]]:
@@ -113,10 +140,7 @@ def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray
     from edgedrive.train.shards import checked_file
 
     directory = Path(directory)
-    index_path = directory / INDEX
-    if not index_path.is_file():
-        raise FileNotFoundError(f"evaluation dataset not found: {index_path} (run the generate_dataset stage)")
-    index = json.loads(index_path.read_text())
+    index_path, index = read_index(directory)
     episodes = []
     for entry in index["episodes"]:
         path = checked_file(directory, entry, index_path, "dataset episode", StageError)
@@ -126,9 +150,8 @@ def load_dataset(directory: str | Path) -> tuple[dict, list[dict[str, np.ndarray
 
 
 def generate_dataset_stage(cfg: Config) -> None:
-    """DVC stage ``generate_dataset``."""
-    from edgedrive.core.hashing import sha256_file
-
+    """DVC stage ``generate_dataset``: the dataset (data only) and the metrics (its rows with the host
+    timings)."""
     d = cfg.dataset
     bundle_dir = Path(cfg.paths.onnx) / "fp32"
     with tracking.stage_run("generate_dataset", cfg):
@@ -139,11 +162,9 @@ def generate_dataset_stage(cfg: Config) -> None:
         with atomic.directory(cfg.paths.dataset) as tmp:
             entries = []
             for ep, episode in evaluation_episodes(cfg, bundle_dir, keep_frames=True):
-                entry = write_episode(tmp, ep, episode) | specs[ep].record()
-                entry["sha256"] = sha256_file(tmp / entry["file"])
-                entries.append(entry)
-                row = {"episode": ep, **specs[ep].record(), **episode.summary, **episode.timing_summary(),
-                       "timing_label": TIMING_LABEL}
+                data = {"episode": ep, **specs[ep].record(), **episode.summary}
+                entries.append(write_episode(tmp, ep, episode) | data)
+                row = data | episode.timing_summary() | {"timing_label": TIMING_LABEL}
                 rows.append(row)
                 mlflow.log_metrics(
                     {f"episode/{k}": float(v) for k, v in row.items() if isinstance(v, (int, float))}, step=ep
@@ -152,7 +173,7 @@ def generate_dataset_stage(cfg: Config) -> None:
             atomic.write_json(
                 tmp / INDEX,
                 {
-                    "format": "edgedrive.eval-dataset/1",
+                    "format": INDEX_FORMAT,
                     "episodes": entries,
                     "seed": d.seed,
                     "sigma": d.sigma,

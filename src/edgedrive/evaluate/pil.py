@@ -3,7 +3,8 @@
 The host drives the simulator; each observation goes over the PIL link (``evaluate.pil_client``) to
 the edge node (``evaluate.edge_node``), and the action it returns is applied. ``run_pil`` starts the
 node, drives ``pil.episodes`` episodes with the host baseline's seeds and reports distance, reward
-and per-step latency against the host (Table 5.7); ``pil_stage`` logs that to MLflow and writes
+and per-step latency against the host (Table 5.7; the host's episodes are read from the dataset's index,
+``deploy.dataset.host_rows``); ``pil_stage`` logs that to MLflow and writes
 ``pil.json``. ``pil_realtime`` reuses ``run_pil`` and ``record_failure``.
 
 Modes: lock-step waits for every action; real-time ticks the simulator at ``pil.realtime_hz`` on the
@@ -16,7 +17,6 @@ straight); after ``pil.abort_after_s`` without any answer the edge is lost (Edge
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -185,20 +185,19 @@ def run_pil(cfg: Config, *, stall: tuple[float, float] | None = None) -> dict:
     """Start the edge node, drive the closed-loop episodes, return the report (raises StageError when
     the edge node fails; nothing is written then). ``stall=(after_s, seconds)`` freezes the edge process
     that long into every episode (the stall trial)."""
+    from edgedrive.deploy.dataset import host_rows as dataset_rows
     from edgedrive.sim.episodes import EpisodeAborted, EpisodeSpec, drive_episode, table_means
     from edgedrive.sim.env import DriveEnv
 
     p = cfg.pil
     bundle_dir = Path(cfg.paths.onnx) / p.precision
-    host_path = Path(cfg.paths.metrics) / "generate_dataset.json"
-    if not host_path.is_file():
-        raise FileNotFoundError(f"host baseline not found: {host_path} (run the generate_dataset stage)")
     # the host's first pil.episodes evaluation episodes (the sets interleaved: evaluation_specs), each
     # driven again with the same seed, road and traffic and the same place in the sampling noise's stream,
-    # so the ratios compare the same episodes
-    host_rows = json.loads(host_path.read_text())["episodes"][: p.episodes]
+    # so the ratios compare the same episodes; their table is in the dataset's index
+    host_rows = dataset_rows(cfg.paths.dataset)[: p.episodes]
     if len(host_rows) < p.episodes:
-        raise StageError(f"pil.episodes is {p.episodes} but {host_path} has {len(host_rows)} episodes: run generate_dataset again")
+        raise StageError(f"pil.episodes is {p.episodes} but the dataset {cfg.paths.dataset} has {len(host_rows)} "
+                         "episodes: run generate_dataset again")
     specs = [EpisodeSpec.from_record(r) if "seed" in r else EpisodeSpec(cfg.dataset.seed + i) for i, r in enumerate(host_rows)]
     host = table_means(host_rows, ["distance_m", "reward"])
     env = DriveEnv(cfg.env, training=False)
