@@ -73,9 +73,9 @@ def test_the_dataset_is_the_same_bytes_from_every_run(two_runs):
     files = _files(first)
     assert dataset.INDEX in files and len(files) == 1 + 3  # the index and one file per episode
     assert files == _files(second)
-    index = json.loads(files[dataset.INDEX])
+    index, again = (json.loads((d / dataset.INDEX).read_text()) for d in (first, second))
     assert index["format"] == dataset.INDEX_FORMAT
-    assert [e["sha256"] for e in index["episodes"]] == [e["sha256"] for e in json.loads(_files(second)[dataset.INDEX])["episodes"]]
+    assert [e["sha256"] for e in index["episodes"]] == [e["sha256"] for e in again["episodes"]]
     for entry in index["episodes"]:
         assert sha256_file(first / entry["file"]) == entry["sha256"]
 
