@@ -157,6 +157,7 @@ stages:
       - src/edgedrive/deploy/dataset.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/lifetime.py
       - src/edgedrive/pi/rootfs.py
       - src/edgedrive/pi/runtimes.py
       - src/edgedrive/pi/containers.py
@@ -275,6 +276,7 @@ stages:
       - src/edgedrive/deploy/dataset.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/lifetime.py
       - src/edgedrive/pi/rootfs.py
       - src/edgedrive/pi/runtimes.py
       - src/edgedrive/pi/containers.py
@@ -325,6 +327,7 @@ stages:
       - src/edgedrive/deploy/dataset.py
       - src/edgedrive/train/shards.py
       - src/edgedrive/pi/emulator.py
+      - src/edgedrive/pi/lifetime.py
       - src/edgedrive/pi/rootfs.py
       - src/edgedrive/pi/runtimes.py
       - src/edgedrive/pi/containers.py

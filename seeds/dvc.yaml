@@ -129,6 +129,7 @@ stages:
         - src/edgedrive/evaluate/edge_eval.py
         - src/edgedrive/deploy/dataset.py
         - src/edgedrive/pi/emulator.py
+        - src/edgedrive/pi/lifetime.py
         - src/edgedrive/pi/rootfs.py
         - src/edgedrive/pi/runtimes.py
         - src/edgedrive/pi/containers.py
@@ -209,6 +210,7 @@ stages:
         - src/edgedrive/evaluate/pil_client.py
         - src/edgedrive/evaluate/edge_node.py
         - src/edgedrive/pi/emulator.py
+        - src/edgedrive/pi/lifetime.py
         - src/edgedrive/pi/rootfs.py
         - src/edgedrive/pi/runtimes.py
         - src/edgedrive/pi/containers.py
