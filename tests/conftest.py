@@ -198,7 +198,9 @@ def pytest_collection_modifyitems(config, items):
         if "smoke_repo" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("smoke_pipeline"))
     # that process starts on the pipeline at once (it builds it), the other on the tests that need no
-    # pipeline, and the readers come last, when it is built: no process waits idle on the build
+    # pipeline, and the readers come last, when it is built: no process waits idle on the build (xdist
+    # keeps this order with --no-loadscope-reorder, which scripts/dev passes; by default it hands out the
+    # biggest groups first, the registry's among them)
     def order(item) -> int:
         names = getattr(item, "fixturenames", ())
         return 0 if "smoke_repo" in names else 2 if "smoke_built" in names else 1
