@@ -3,6 +3,8 @@ dynamic qemu on the emulated Pi's root filesystem, counting a guest program and 
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import shutil
 import subprocess
@@ -147,6 +149,15 @@ def counter(tmp_path_factory):
     """(prefix, rootfs, plugin): the emulated Pi's root filesystem (built if missing) seen by the
     dynamic qemu, and the plugin."""
     return insn_count.setup_counter(from_dict(compose_params()).edge, SRC, tmp_path_factory.mktemp("insn-cache"))
+
+
+@pytest.mark.parametrize("runtime", ["host", "container", "remote"])
+def test_the_counter_counts_on_the_emulated_pi_wherever_the_edge_node_runs(counter, runtime, tmp_path):
+    # the host and container runtimes' node sees "/", the remote one (a real Pi) none here: counting and
+    # timing still run on the emulated Pi's build, not on the host's own libraries or a traceback
+    edge = dataclasses.replace(from_dict(compose_params()).edge, runtime=runtime)
+    other = insn_count.setup_counter(edge, SRC, tmp_path)
+    assert other.rootfs == counter.rootfs != Path("/")
 
 
 def _loop_program(n: int) -> list[str]:

@@ -188,11 +188,19 @@ class Counter(NamedTuple):
 
 def setup_counter(edge_cfg: EdgeConfig, src: Path, cache: Path | None = None) -> Counter:
     """The emulated Pi's root filesystem (built if missing), its prefix and the plugin, cached in
-    ``cache`` (default: the emulator's cache)."""
-    from edgedrive.pi.emulator import EmulatedPi
-    from edgedrive.pi.rootfs import GUEST_CPUINFO, cache_root
+    ``cache`` (default: the emulator's cache). The counter runs qemu-user itself on that filesystem
+    whatever ``edge.runtime`` says: an edge node on the host, in a container or on a real Pi (remote) is
+    still counted and timed on the emulated Pi. CountError when it cannot be built or found here."""
+    import dataclasses
 
-    rootfs = EmulatedPi(edge_cfg, src).ensure()
+    from edgedrive.pi.emulator import EmulatedPi
+    from edgedrive.pi.rootfs import GUEST_CPUINFO, EmulatorError, cache_root
+
+    own = edge_cfg if edge_cfg.runtime in ("rootfs", "proot") else dataclasses.replace(edge_cfg, runtime="rootfs")
+    try:
+        rootfs = EmulatedPi(own, src).ensure()
+    except EmulatorError as exc:
+        raise CountError(f"the instruction counter needs the emulated Pi's root filesystem: {exc}") from None
     cache = Path(cache) if cache is not None else cache_root()
     return Counter(guest_prefix(rootfs, rootfs / GUEST_CPUINFO.lstrip("/"), cache), rootfs, build_plugin(cache))
 
