@@ -405,6 +405,9 @@ def test_a_host_process_bound_to_its_caller_dies_with_a_killed_caller():
         "import subprocess, time\n"
         "from edgedrive.pi.lifetime import bound_to_caller\n"
         "p = subprocess.Popen(bound_to_caller(['sleep', '300']))\n"
+        # setpriv sets the signal, then execs: report the child once it runs sleep, not in that instant
+        "import os\n"
+        "while not os.readlink(f'/proc/{p.pid}/exe').endswith('sleep'): time.sleep(0.01)\n"
         "print(p.pid, flush=True); time.sleep(300)\n")
 
 
