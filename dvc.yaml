@@ -195,6 +195,7 @@ stages:
       - src/edgedrive/deploy/export.py
       - src/edgedrive/deploy/quantize.py
       - src/edgedrive/deploy/mixed_precision.py
+      - src/edgedrive/deploy/pixel_input.py
       - src/edgedrive/edge
       - src/edgedrive/train
       - src/edgedrive/sim
@@ -280,6 +281,7 @@ stages:
       - src/edgedrive/pi/rootfs.py
       - src/edgedrive/pi/runtimes.py
       - src/edgedrive/pi/containers.py
+      - docker/edge-requirements.txt
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32
@@ -331,6 +333,7 @@ stages:
       - src/edgedrive/pi/rootfs.py
       - src/edgedrive/pi/runtimes.py
       - src/edgedrive/pi/containers.py
+      - docker/edge-requirements.txt
       - src/edgedrive/edge
       - src/edgedrive/sim
       - ${paths.onnx}/fp32

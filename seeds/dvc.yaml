@@ -214,6 +214,7 @@ stages:
         - src/edgedrive/pi/rootfs.py
         - src/edgedrive/pi/runtimes.py
         - src/edgedrive/pi/containers.py
+        - docker/edge-requirements.txt
         - src/edgedrive/edge
         - ${paths.seeds}/${item}/model/onnx/fp32
         - ${paths.seeds}/${item}/model/onnx/fp16

@@ -224,6 +224,19 @@ def test_int8_is_static_qdq(staged, name):
     assert int8_weights
 
 
+def test_int8_encoder_reads_its_pixels_exactly_and_says_so(staged):
+    """The stage's INT8 encoder has no float op before its first conv (edgedrive.deploy.pixel_input), and
+    quantize.json and the report say so."""
+    from edgedrive.deploy.pixel_input import pixel_input_kind
+
+    model = onnx.load(str(onnx_root(staged) / "int8" / "encoder.onnx"))
+    assert pixel_input_kind(model) == "exact"
+    assert "Div" not in {n.op_type for n in model.graph.node}
+    metrics = json.loads((Path(staged["cfg"].paths.metrics) / "quantize.json").read_text())
+    assert metrics["int8_pixel_input"] == "exact"
+    assert "pixel input: exactly" in (Path(staged["cfg"].paths.reports) / "quantize.md").read_text()
+
+
 def test_edge_actor_equals_the_trained_actor_on_the_state() -> None:
     """The export graph's split first layer computes what ActorMean(StateBuilder(...)) computes."""
     from edgedrive.train.agent import ActorMean, StateBuilder

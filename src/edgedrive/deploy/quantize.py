@@ -14,6 +14,9 @@
   driving episodes whose seeds the evaluation dataset does not use): :mod:`edgedrive.deploy.mixed_precision`
   searches, :class:`Int8Builder` builds and measures each candidate. Every candidate reuses one
   pre-processing and one calibration per model (onnxruntime's ``calibration_cache_path``).
+- Pixels: every INT8 encoder whose first conv is quantized reads its uint8 pixels as int8 at scale 1/255,
+  exactly, with no float op before that conv (:mod:`edgedrive.deploy.pixel_input`; estimated Pi 4: the
+  default bundle's encoder 3.75 -> 3.36 ms in the study of docs/quantization-history.md).
 - Cost: with ``quantize.cost`` pi4_estimated the stage is given a :data:`BundleCosts` (bundles'
   estimated Raspberry Pi 4 time per inference, many in one guest process, from
   :mod:`edgedrive.pi.bundle_timing`, which this part of the package may not import:
@@ -47,6 +50,7 @@ from edgedrive.deploy import bundle
 from edgedrive.core.config import Config, QuantizeConfig
 from edgedrive.core.sampling import evenly_spaced
 from edgedrive.deploy.export import ort_session, run_bundle
+from edgedrive.deploy.pixel_input import exact_pixel_input, pixel_input_kind
 from edgedrive.deploy.mixed_precision import (DescentResult, Layer, SearchResult, cost_descent, descent_order,
                                              greedy_float_layers, quantizable_layers, search_markdown)
 from edgedrive.core.stage import StageError
@@ -219,6 +223,13 @@ def size_table(sizes: dict[str, dict[str, int]]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def pixel_input_line(kind: str) -> str:
+    """The report's line on how the INT8 encoder reads its pixels (:func:`pixel_input_kind`)."""
+    what = {"exact": "exactly, as int8 x - 128 at scale 1/255, no float op before the first conv",
+            "quantized": "through float Cast and Div and a calibrated QuantizeLinear"}.get(kind, kind)
+    return f"INT8 encoder's pixel input: {what}.\n"
+
+
 @contextlib.contextmanager
 def _bundle_dirs(onnx_root: str, precisions: tuple[str, ...]) -> Iterator[dict[str, Path]]:
     """Temporary directories that replace every bundle together on success and vanish on an error."""
@@ -276,6 +287,11 @@ class Int8Builder:
             dst.parent.mkdir(parents=True, exist_ok=True)
             quantize_int8(self.pre[name], dst, self.inputs[name], self.q.per_channel, self.q.calibrate_method,
                           exclude=exclude, only=only, cache=self.work / f"calibration-{name}.json")
+            if name == bundle.ENCODER_FILE:
+                rewritten, why_not = exact_pixel_input(onnx.load(str(dst)))
+                if why_not is None:
+                    onnx.save(rewritten, str(dst))
+                    ort_session(dst)
             self._built[key] = dst
         return self._built[key]
 
@@ -595,12 +611,13 @@ def quantize_stage(cfg: Config, open_cost: CostOpener | None = None) -> None:
             "calibrate_method": q.calibrate_method,
             "per_channel": q.per_channel,
             "int8_float_nodes": kept_float,
+            "int8_pixel_input": pixel_input_kind(onnx.load(str(found["directory"] / bundle.ENCODER_FILE))),
             "int8_output_bias_correction": {bundle.ACTOR_FILE: builder.correction(found["directory"])} if q.bias_correction else {},
             "activation_type": ACTIVATION_TYPE.name,
             "weight_type": WEIGHT_TYPE.name,
         }
         atomic.write_json(metrics_json, metrics)
-        atomic.write_text(report_md, size_table(sizes) + "\n" + search_markdown(
+        atomic.write_text(report_md, size_table(sizes) + "\n" + pixel_input_line(metrics["int8_pixel_input"]) + "\n" + search_markdown(
             builder.layers, found["contributions"], found["sqnr"], builder.fixed, result, found["costs"], q.rmse_budget,
             found["savings"], descent, found["estimated"]))
         mlflow.log_metrics(
@@ -610,6 +627,7 @@ def quantize_stage(cfg: Config, open_cost: CostOpener | None = None) -> None:
                "int8_bundles_measured": float(metrics["int8_search"]["bundles_measured"])}
         )
         mlflow.set_tags({"host_rmse": SANITY_LABEL, "activation_type": ACTIVATION_TYPE.name,
+                         "int8_pixel_input": metrics["int8_pixel_input"],
                          "int8_float_layers": ", ".join(float_layers) or "none", "int8_cost": q.cost})
         if descent is not None:
             mlflow.log_metrics({"int8_pi4_ms_estimated": descent.cost, "fp32_pi4_ms_estimated": found["estimated"]["fp32"],

@@ -33,6 +33,7 @@ from edgedrive.core.stage import StageError
 from edgedrive.deploy import bundle
 from edgedrive.deploy.dataset import load_dataset
 from edgedrive.pi import insn_count, pi4_estimate
+from edgedrive.pi.bundle_timing import BundleTimer, BundleTimingError
 from edgedrive.pi.pi4_timing import TimingParams
 
 log = logging.getLogger(__name__)
@@ -75,8 +76,6 @@ def observation_bytes(image_shape: tuple[int, int], nav_dim: int) -> tuple[int, 
 def count_precisions(cfg: Config) -> dict:
     """Every precision's bundle counted and estimated, over frames evenly spread over the evaluation
     dataset, and the link's estimate."""
-    from edgedrive.pi.bundle_timing import BundleTimer, BundleTimingError
-
     cost = cfg.edge_cost
     _, episodes = load_dataset(cfg.paths.dataset)
     pixels = np.concatenate([e["pixels"] for e in episodes])
@@ -99,8 +98,6 @@ def count_precisions(cfg: Config) -> dict:
 
 
 def _count_and_estimate(cfg: Config, timer, inputs: Path) -> dict:
-    from edgedrive.pi.bundle_timing import BundleTimingError
-
     cost, model = cfg.edge_cost, timer.model
     counter = timer.guest.counter
     report: dict = {"label": LABEL, "pi4_label": PI4_LABEL, "processes": cost.processes, "frames": cost.frames,

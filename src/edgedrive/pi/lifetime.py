@@ -6,6 +6,9 @@ parent-death signal, set before ``setpriv`` execs the command and kept across ev
 wrappers behind it (unshare, chroot, env, setarch, qemu). The kernel sends it when the *thread* that
 started the process ends, so start a guest from a thread that outlives it (the blocking
 ``subprocess.run`` always does; a ``Popen`` kept by a context manager in the stage's own thread does).
+One window is left: a parent killed after the fork and before ``setpriv`` has set the signal (the prctl
+call) leaves that child unsignalled; it is the instant between two system calls, and the tests wait for
+the child's exec before they kill its parent.
 Pure: it builds a command line and runs nothing.
 """
 
