@@ -30,7 +30,7 @@ from edgedrive.core.source import SRC_DIR
 from edgedrive.core.stage import StageError
 from edgedrive.deploy import bundle
 from edgedrive.deploy.export import export_encoder
-from edgedrive.evaluate.edge_count import checked_counts, count_precisions, edge_count_stage, observation_bytes
+from edgedrive.evaluate.edge_count import checked_counts, edge_count_stage, observation_bytes
 from edgedrive.evaluate.figures import version_figures
 from edgedrive.evaluate.gates import Champion, read_inputs, verdicts
 from edgedrive.pi import insn_count, pi4_estimate, timed_runs
@@ -260,18 +260,28 @@ def test_a_qemu_without_plugins_fails_the_stage_closed(tmp_path, monkeypatch, bu
     assert run.data.metrics == {} and client.list_artifacts(run.info.run_id) == []  # no figure of any kind
 
 
-def test_each_precision_is_counted_and_estimated_on_its_own_bundle(tmp_path):
-    """count_precisions over three bundles of clearly different work, each under its precision's folder:
+def test_each_precision_is_counted_and_estimated_on_its_own_bundle(tmp_path, monkeypatch):
+    """The edge_count stage over three bundles of clearly different work, each under its precision's folder:
     the trivial encoder (fp32), one 3x3 convolution to 16 channels (int8) and to 64 (fp16), the same actor.
-    Each precision's counts and estimate are its own bundle's, and the ratios over fp32 are theirs."""
+    Each precision's counts and estimate are its own bundle's, the ratios over fp32 are theirs, and the
+    MLflow metrics the stage logs for a precision are that precision's figures in edge_count.json (not
+    another precision's)."""
+    import mlflow
+
+    from edgedrive.core import tracking
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.chdir(tmp_path)
     onnx = tmp_path / "onnx"
     _write(onnx / "fp32", encoder_graph(np.random.default_rng(2)))
     _write(onnx / "int8", conv_encoder(600, 8, 8, cout=16))
     _write(onnx / "fp16", conv_encoder(600, 8, 8, cout=64))
     cfg = _stage_cfg(tmp_path, onnx, processes=1, frames=2, timing_frames=2, link_frames=2)
-    report = count_precisions(cfg)
+    edge_count_stage(cfg)
+    report = json.loads((Path(cfg.paths.metrics) / "edge_count.json").read_text())
     p = report["precisions"]
-    assert list(p) == ["fp32", "fp16", "int8"]
+    assert sorted(p) == ["fp16", "fp32", "int8"]  # edge_count.json is written with sorted keys
     insns = {name: r["insns_per_frame"] for name, r in p.items()}
     ms = {name: r["pi4"]["inference"]["ms"]["estimate"] for name, r in p.items()}
     assert insns["fp32"] < insns["int8"] < insns["fp16"], insns  # each its own bundle's work
@@ -286,6 +296,21 @@ def test_each_precision_is_counted_and_estimated_on_its_own_bundle(tmp_path):
     assert min(report["ratios"].values()) > 1
     assert report["timing_model"] == PARAMS.as_dict() and report["band"] == BAND  # the model paths.timing_model names
     assert report["link"]["compute"]["ms"]["estimate"] > 0 and report["link"]["frames"] == 2
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name(cfg.tracking.experiment).experiment_id],
+                                f"tags.`{tracking.KIND_TAG}` = 'stage'")
+    assert run.data.tags["stage"] == "edge_count" and run.info.status == "FINISHED"
+    logged = run.data.metrics
+    for name, r in p.items():  # the three estimates differ (above): a metric logged from the wrong precision shows
+        band = r["pi4"]["inference"]["ms"]
+        assert logged[f"{name}/insns_per_frame"] == pytest.approx(r["insns_per_frame"])
+        assert logged[f"{name}/encoder_insns_per_frame"] == pytest.approx(r["encoder"]["median"])
+        assert logged[f"{name}/pi4_ms_estimated"] == pytest.approx(band["estimate"]) == pytest.approx(ms[name])
+        assert logged[f"{name}/pi4_ms_optimistic_estimated"] == pytest.approx(band["optimistic"])
+        assert logged[f"{name}/pi4_ms_pessimistic_estimated"] == pytest.approx(band["pessimistic"])
+        assert logged[f"{name}/pi4_cycles_estimated"] == pytest.approx(r["pi4"]["inference"]["cycles"])
+    assert {k: logged[k] for k in report["ratios"]} == pytest.approx(report["ratios"])
+    assert logged["link/pi4_ms_pessimistic_estimated"] == pytest.approx(report["link"]["ms"]["pessimistic"])
 
 
 def test_edge_count_needs_the_fitted_model(tmp_path):
