@@ -14,7 +14,7 @@ import pytest
 from edgedrive.core.config import GatesConfig
 from edgedrive.evaluate.figures import Figure, version_figures
 from edgedrive.evaluate.gates import (ABSOLUTE, ESTIMATE_FRAMES_MIN, Champion, check, gate_markdown, gate_metrics,
-                                      informational, verdicts, verdicts_from_metrics)
+                                      informational, read_inputs, verdicts, verdicts_from_metrics)
 
 GATES = GatesConfig(
     int8_rmse_max=0.005,
@@ -91,6 +91,48 @@ def test_without_a_champion_only_the_absolute_gates_apply():
     assert step.value == pytest.approx(20.4) and step.threshold == pytest.approx(100.0)  # 200 ms x (1 - 0.5)
     assert step.margin == pytest.approx(79.6)
     assert results["distance_ratio"].margin == pytest.approx(0.01)  # >=: value - threshold
+
+
+def test_the_real_time_budget_is_the_period_less_the_margin():
+    """With realtime_margin 0.25 (not 0.5, where 1 - m and m are the same number) the budget is
+    200 ms x 0.75 = 150 ms: a 120.4 ms step passes it and fails the 100 ms of the default margin."""
+    quarter = dataclasses.replace(GATES, realtime_margin=0.25)
+    step = by_gate(verdicts(quarter, figures(pessimistic_ms=120.0)))["pi4_step_ms_pessimistic"]
+    assert step.threshold == pytest.approx(150.0) and step.passed and step.margin == pytest.approx(150.0 - 120.4)
+    assert not by_gate(verdicts(GATES, figures(pessimistic_ms=120.0)))["pi4_step_ms_pessimistic"].passed
+
+
+def test_each_gate_asks_its_own_number_of_runs():
+    """gates.runs (5 here, not ESTIMATE_FRAMES_MIN's 3) is asked of the real-time estimate only; the cycles
+    comparison asks ESTIMATE_FRAMES_MIN frames; the RMSE and distance gates one run each."""
+    five = dataclasses.replace(GATES, runs=5)
+    results = by_gate(verdicts(five, figures(), CHAMPION))
+    assert {name: v.min_runs for name, v in results.items()} == {
+        "int8_rmse": 1, "pi4_step_ms_pessimistic": 5, "distance_ratio": 1,
+        "cycles_vs_champion": ESTIMATE_FRAMES_MIN, "rmse_vs_champion": 1, "distance_ratio_vs_champion": 1}
+    assert {name: v.runs for name, v in results.items()} == {
+        "int8_rmse": 3, "pi4_step_ms_pessimistic": 8, "distance_ratio": 3,
+        "cycles_vs_champion": 8, "rmse_vs_champion": 3, "distance_ratio_vs_champion": 3}
+    assert all(v.passed for v in results.values())
+
+
+@pytest.mark.parametrize("driven", ["fp16", "fp32"])
+def test_the_gates_read_the_stage_metrics_and_refuse_a_pil_run_of_another_precision(tmp_path, driven):
+    import json
+
+    from edgedrive.core.compose import compose_params
+    from edgedrive.core.config import from_dict
+    from edgedrive.core.stage import StageError
+
+    cfg = from_dict(compose_params([]))
+    cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, metrics=str(tmp_path)))
+    tables = dict(zip(("edge_eval", "edge_count", "pil", "generate_dataset"), metrics()))
+    for name, table in tables.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(table))
+    assert read_inputs(cfg).figures("int8") == figures()  # every figure the gates read, from the four files
+    (tmp_path / "pil.json").write_text(json.dumps({**tables["pil"], "precision": driven}))
+    with pytest.raises(StageError, match=f"the gates judge int8, but the PIL stage drove '{driven}'"):
+        read_inputs(cfg)
 
 
 def test_with_a_champion_the_relative_gates_apply():
