@@ -9,7 +9,8 @@ import pytest
 
 from edgedrive.core.compose import compose_params
 from edgedrive.core.config import from_dict
-from edgedrive.evaluate.pil_realtime import counted, markdown, stall_line, stall_skipped, summarise_rate, summarise_stall
+from edgedrive.evaluate.pil_realtime import (counted, markdown, realtime_config, stall_config, stall_line, stall_skipped,
+                                             summarise_rate, summarise_stall)
 
 
 def _report(rows, distance_ratio=0.5, reward_ratio=0.25):
@@ -73,19 +74,19 @@ def test_counted_is_singular_for_exactly_one() -> None:
 
 
 def test_stall_trial_row_and_line() -> None:
-    cfg = _cfg()
+    cfg = _cfg(stall_rate_hz=10.0)  # not the 5 Hz of pil.realtime_hz, the first real-time rate and env.policy_frequency
     stall = summarise_stall({"episodes": [STALL_ROW], "stall": {"episodes_stalled": 1}}, cfg)
-    assert stall["rate_hz"] == 5.0 and stall["stall_after_s"] == 20.0 and stall["stall_s"] == 2.0 and stall["stalled"] == 1
+    assert stall["rate_hz"] == 10.0 and stall["stall_after_s"] == 20.0 and stall["stall_s"] == 2.0 and stall["stalled"] == 1
     assert stall["safe_steps"] == 8 and stall["first_safe_after_s"] == 0.6 and stall["blind_distance_m"] == 9.25
     assert stall_line(stall) == (
-        "Stall trial at 5 Hz, the edge frozen for 2 s after 20 s: the safe action 0.60 s after the last fresh "
+        "Stall trial at 10 Hz, the edge frozen for 2 s after 20 s: the safe action 0.60 s after the last fresh "
         "answer, for 8 steps; 9.2 m driven blind, 1 stale answer dropped; the episode ended route_complete after 500.4 m.")
     one = summarise_stall({"episodes": [{**STALL_ROW, "safe_steps": 1, "stale_replies": 2}], "stall": {"episodes_stalled": 1}}, cfg)
     assert "for 1 step;" in stall_line(one) and "2 stale answers dropped" in stall_line(one)
     early = summarise_stall({"episodes": [{**STALL_ROW, "outcome": "off_lane", "steps": 40, "safe_steps": 0,
                                             "first_safe_after_s": float("nan")}], "stall": {"episodes_stalled": 0}}, cfg)
     assert stall_line(early).endswith("the episode ended (off_lane, 40 steps) before the stall.")
-    assert "Stall trial at 5 Hz" in markdown([], "int8", "emulated", 400.0, stall)
+    assert "Stall trial at 10 Hz" in markdown([], "int8", "emulated", 400.0, stall)
 
 
 def test_stall_trial_is_skipped_when_off_or_not_ours_to_freeze() -> None:
@@ -94,4 +95,20 @@ def test_stall_trial_is_skipped_when_off_or_not_ours_to_freeze() -> None:
     cfg = _cfg()
     remote = dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, runtime="remote"))
     assert "runtime=remote" in stall_skipped(remote)
+    container = dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, runtime="container"))
+    assert stall_skipped(container) == "runtime=container: the edge process is not ours to freeze"
+    for runtime in ("host", "rootfs"):  # edge processes this host started: frozen with SIGSTOP
+        assert stall_skipped(dataclasses.replace(cfg, edge=dataclasses.replace(cfg.edge, runtime=runtime))) is None
     assert stall_line({"skipped": "pil.stall_s is 0"}) == "Stall trial: skipped (pil.stall_s is 0)."
+
+
+def test_each_trial_drives_its_own_rate_and_episodes() -> None:
+    """A rate's trial drives pil.realtime_episodes (3, not the lock-step pil.episodes' 10) at that rate; the
+    stall trial one episode at pil.stall_rate_hz; the stage's own config is left as it was."""
+    cfg = _cfg(stall_rate_hz=10.0)
+    assert (cfg.pil.mode, cfg.pil.episodes, cfg.pil.realtime_episodes) == ("lockstep", 10, 3)
+    rate = realtime_config(cfg, 20)
+    assert (rate.pil.mode, rate.pil.realtime_hz, rate.pil.episodes) == ("realtime", 20.0, 3)
+    stall = stall_config(cfg)
+    assert (stall.pil.mode, stall.pil.realtime_hz, stall.pil.episodes) == ("realtime", 10.0, 1)
+    assert (cfg.pil.mode, cfg.pil.realtime_hz, cfg.pil.episodes) == ("lockstep", 5.0, 10)
