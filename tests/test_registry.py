@@ -412,9 +412,11 @@ def local_registry(tmp_path_factory):
     return client
 
 
-def _gated_version(client, rmse=0.003, step_ms=40.0, step_frames=8, cycles=9.0e6, champion_cycles=None):
-    """A version of the gated precision whose run holds what the gate stage records: the figures the
-    gates read and gate_metrics of their verdicts (against a champion of ``champion_cycles``, if given)."""
+def _gated_version(client, rmse=0.003, step_ms=40.0, step_frames=8, cycles=9.0e6, champion_cycles=None,
+                   tags=None, precision=GATED):
+    """A version of ``precision`` (the gated one unless given) whose run holds what the gate stage records:
+    the figures the gates read and gate_metrics of their verdicts (against a champion of ``champion_cycles``,
+    if given); ``tags`` replace the run's tags (a gate stage's run of that precision)."""
     from mlflow.entities import Metric
 
     figures = {f.key: f for f in (Figure("emulated.rmse_vs_fp32", rmse, "", 3),
@@ -425,11 +427,11 @@ def _gated_version(client, rmse=0.003, step_ms=40.0, step_frames=8, cycles=9.0e6
     results = verdicts(TAMPER_GATES, figures, champion)
     recorded = {**{k: f.value for k, f in figures.items()}, **gate_metrics(results)}
     experiment = client.get_experiment_by_name("tamper").experiment_id
-    run = client.create_run(experiment, tags={"stage": "gate", "edgedrive.precision": GATED})
+    run = client.create_run(experiment, tags=tags or {"stage": "gate", "edgedrive.precision": precision})
     now = int(time.time() * 1000)
     client.log_batch(run.info.run_id, metrics=[Metric(k, v, now, 0) for k, v in recorded.items()])
     client.set_terminated(run.info.run_id)
-    mv = client.create_model_version(registry.model_name(GATED), f"runs:/{run.info.run_id}/model", run.info.run_id)
+    mv = client.create_model_version(registry.model_name(precision), f"runs:/{run.info.run_id}/model", run.info.run_id)
     return mv, {v.gate: v for v in results}
 
 
@@ -462,3 +464,49 @@ def test_a_failed_version_whose_figure_threshold_or_run_count_was_rewritten_does
     assert not check.passed  # the second write is what refuses it
     assert check.problems == [f"metric {key} of run {mv.run_id} was written more than once (changed after the gate ran)"]
     assert key in check.reason()
+
+
+@pytest.mark.parametrize("tags", [{"stage": "train", "edgedrive.precision": GATED}, {"stage": "gate", "edgedrive.precision": "fp32"},
+                                  {"edgedrive.precision": GATED}], ids=["another-stage", "another-precision", "no-stage"])
+def test_a_version_whose_run_is_not_a_gate_run_of_its_precision_does_not_verify(local_registry, tags):
+    """Figures and thresholds that would pass, in a run some other stage (or another precision's gate) wrote:
+    the version does not verify, and no verdict is rebuilt from that run."""
+    mv, gated = _gated_version(local_registry, tags=tags)
+    assert all(v.passed for v in gated.values())
+    check = registry.verify(local_registry, mv)
+    assert not check.passed and check.verdicts == []
+    assert check.problems == [f"its run {mv.run_id} is not a gate stage's {GATED} run"]
+
+
+def test_a_version_of_a_precision_that_is_not_gated_does_not_verify(local_registry):
+    """An fp32 version whose own gate run would pass: only edgedrive-int8 is judged and deployed."""
+    name = registry.model_name("fp32")
+    if not local_registry.search_registered_models(f"name = '{name}'"):
+        local_registry.create_registered_model(name)
+    mv, gated = _gated_version(local_registry, precision="fp32")
+    assert all(v.passed for v in gated.values())
+    check = registry.verify(local_registry, mv)
+    assert not check.passed and check.verdicts == []
+    assert check.problems == [f"{name} is not gated (only {registry.model_name(GATED)} is judged and deployed)"]
+
+
+def test_a_check_without_verdicts_does_not_pass():
+    assert not registry.VersionCheck(registry.model_name(GATED), "1", "run").passed
+
+
+def test_a_champion_that_does_not_verify_lends_no_figure(local_registry):
+    """The champion's figures are read from its run only when its verdict recomputes as a pass: a failed
+    version set as champion (as the UI allows) gives NaN figures and says why, which fails every comparison."""
+    name = registry.model_name(GATED)
+    good, _ = _gated_version(local_registry, cycles=8.5e6)
+    bad, _ = _gated_version(local_registry, rmse=0.009, cycles=7.0e6)
+    try:
+        local_registry.set_registered_model_alias(name, registry.CHAMPION, good.version)
+        assert registry.read_champion(local_registry) == Champion(str(good.version), 8.5e6, 0.003, 0.99, "")
+        local_registry.set_registered_model_alias(name, registry.CHAMPION, bad.version)
+        champion = registry.read_champion(local_registry)
+        assert champion.version == str(bad.version)
+        assert np.isnan([champion.cycles_per_frame, champion.rmse_vs_fp32, champion.distance_ratio]).all()
+        assert champion.problem.startswith("does not verify: int8_rmse FAIL")
+    finally:
+        local_registry.delete_registered_model_alias(name, registry.CHAMPION)
