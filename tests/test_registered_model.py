@@ -8,7 +8,7 @@ from __future__ import annotations
 import mlflow
 import pytest
 
-from edgedrive.evaluate.registry import ensure_registered_model, set_alias
+from edgedrive.evaluate.registry import ALIAS_TRIES, ensure_registered_model, set_alias
 
 
 @pytest.fixture
@@ -69,8 +69,35 @@ def test_an_alias_set_by_another_gate_in_between_is_set_again_to_ours(client, tm
     assert str(client.get_model_version_by_alias("edgedrive-int8", "candidate").version) == "2"  # the last writer's
 
 
+class _Counted:
+    """A real client whose alias writes are counted; ``always_raced``: every write loses the race."""
+
+    def __init__(self, client, always_raced=False):
+        self.client, self.always_raced, self.calls = client, always_raced, 0
+
+    def set_registered_model_alias(self, name, alias, version):
+        self.calls += 1
+        if self.always_raced:
+            raise mlflow.exceptions.MlflowException(
+                "(sqlite3.IntegrityError) UNIQUE constraint failed: registered_model_aliases.workspace, "
+                "registered_model_aliases.name, registered_model_aliases.alias")
+        return self.client.set_registered_model_alias(name, alias, version)
+
+
 def test_any_other_alias_error_is_raised(client):
     _two_versions(client)
+    counted = _Counted(client)
     with pytest.raises(mlflow.exceptions.MlflowException) as raised:
-        set_alias(client, "edgedrive-int8", "candidate", "7")  # no such version
+        set_alias(counted, "edgedrive-int8", "candidate", "7")  # no such version
     assert "UNIQUE" not in str(raised.value)
+    assert counted.calls == 1  # raised at once: only a lost race is tried again
+
+
+def test_an_alias_that_loses_every_race_is_an_error_not_a_silent_return(client):
+    _two_versions(client)
+    counted = _Counted(client, always_raced=True)
+    with pytest.raises(mlflow.exceptions.MlflowException, match="UNIQUE constraint failed: registered_model_aliases"):
+        set_alias(counted, "edgedrive-int8", "candidate", "2")
+    assert counted.calls == ALIAS_TRIES
+    with pytest.raises(mlflow.exceptions.MlflowException):
+        client.get_model_version_by_alias("edgedrive-int8", "candidate")  # it was never set
