@@ -192,6 +192,15 @@ def test_processes_that_disagree_are_refused():
     counts = {name: {"median": 1e6, "spread": 0.02, "process_medians": [1e6, 1.02e6, 1e6]} for name in ("encoder", "actor")}
     with pytest.raises(StageError, match="not reproducible"):
         checked_counts(counts, CFG.edge_cost, "int8")
+    # either part beyond edge_cost.max_spread (0.5 %) refuses the count, not only the first one read
+    encoder = {"median": 5e6, "spread": 0.001, "process_medians": [5e6, 5.005e6, 5e6]}
+    actor = {"median": 2e5, "spread": 0.006, "process_medians": [2e5, 2.012e5, 2e5]}
+    with pytest.raises(StageError, match=r"^fp16 actor: .* differ by 0\.600 % \(> edge_cost\.max_spread 0\.500 %\)"):
+        checked_counts({"encoder": encoder, "actor": actor}, CFG.edge_cost, "fp16")
+    # within it, at the bound itself: the figures are the two medians' sum and the wider spread
+    actor = {**actor, "spread": CFG.edge_cost.max_spread}
+    figures = checked_counts({"encoder": encoder, "actor": actor}, CFG.edge_cost, "fp16")
+    assert figures == {"encoder": encoder, "actor": actor, "insns_per_frame": 5.2e6, "spread": 0.005}
 
 
 def _stage_cfg(root: Path, onnx: Path, **edge_cost):
