@@ -5,10 +5,10 @@
   ``edge_cost.frames`` frames; processes that disagree by more than ``edge_cost.max_spread`` fail the
   stage. Information: the gates compare estimated cycles.
 - **Estimate** (``pi4_estimated.``): the timing plugin follows ``edge_cost.timing_frames`` frames of each
-  bundle (its blocks, simulated caches and branch predictor: :mod:`edgedrive.pi.timed_runs`), and the
-  timing model the pi4_timing stage fitted on published Pi 4 measurements (``paths.timing_model``)
-  turns them into milliseconds at ``edge_cost.pi4.clock_ghz``, each with the band of the model's held-out
-  error (:mod:`edgedrive.pi.pi4_estimate`).
+  bundle, the three in one guest process (its blocks, simulated caches and branch predictor:
+  :mod:`edgedrive.pi.timed_runs`), and the timing model the pi4_timing stage fitted on published Pi 4
+  measurements (``paths.timing_model``) turns them into milliseconds at ``edge_cost.pi4.clock_ghz``, each
+  with the band of the model's held-out error (:mod:`edgedrive.pi.pi4_estimate`).
 - **Link** (``pi4_estimated.``): the edge server's receive / seal / reply path per frame, timed the same
   way, plus the network model of ``edge_cost.link``. No wall time enters any figure here.
 
@@ -97,32 +97,46 @@ def count_precisions(cfg: Config) -> dict:
     return report
 
 
+def count_all(counter, bundles: dict[str, Path], inputs: Path, cost: EdgeCostConfig) -> dict[str, dict]:
+    """Every bundle's counts (insn_count.summarize's) from its ``cost.processes`` guest processes, one
+    process at a time: run two at a time, the int8 actor's process medians spread up to 0.50 % (one
+    process's calls ~1,300 instructions heavier), one at a time 0.002 % (docs/reproducibility.md).
+    StageError names the precision whose count failed."""
+    out = {}
+    for precision, directory in bundles.items():
+        try:
+            out[precision] = insn_count.count_bundle(counter.prefix, counter.rootfs, counter.plugin, directory, inputs,
+                                                     REPO_SRC, cost.frames, cost.processes)
+        except (insn_count.CountError, ValueError) as exc:
+            raise StageError(f"counting the {precision} bundle failed: {exc}") from None
+    return out
+
+
 def _count_and_estimate(cfg: Config, timer, inputs: Path) -> dict:
     cost, model = cfg.edge_cost, timer.model
-    counter = timer.guest.counter
     report: dict = {"label": LABEL, "pi4_label": PI4_LABEL, "processes": cost.processes, "frames": cost.frames,
                     "timing_frames": cost.timing_frames, "clock_ghz": cost.pi4.clock_ghz,
                     "timing_model": model.params.as_dict(), "band": model.band,
                     "held_out": {k: model.held_out[k] for k in ("n", "mape", "worst_case", "worst_error")},
                     "precisions": {}}
+    dirs = {precision: Path(cfg.paths.onnx) / precision for precision in PRECISIONS}
+    counts = count_all(timer.guest.counter, dirs, inputs, cost)
+    try:
+        # one guest process for the three bundles, in this order (timed_runs.time_bundles: a primer run
+        # ahead, so that no bundle pays for finding the process cold)
+        estimates = dict(zip(dirs, timer.estimate_many(list(dirs.values()))))
+    except BundleTimingError as exc:
+        raise StageError(f"estimating the bundles ({', '.join(dirs)}) failed: {exc}") from None
     image_shape = None
-    for precision in PRECISIONS:
-        bundle_dir = Path(cfg.paths.onnx) / precision
-        try:
-            counts = insn_count.count_bundle(counter.prefix, counter.rootfs, counter.plugin, bundle_dir, inputs,
-                                             REPO_SRC, cost.frames, cost.processes)
-        except (insn_count.CountError, ValueError) as exc:
-            raise StageError(f"counting the {precision} bundle failed: {exc}") from None
-        figures = checked_counts(counts, cost, precision)
-        try:
-            figures["pi4"] = timer.estimate(bundle_dir)
-        except BundleTimingError as exc:
-            raise StageError(f"estimating the {precision} bundle failed: {exc}") from None
+    for precision, bundle_dir in dirs.items():
+        figures = checked_counts(counts[precision], cost, precision)
+        figures["pi4"] = estimates[precision]
         report["precisions"][precision] = figures
         image_shape = tuple(bundle.read_bundle(bundle_dir)["image_shape"][:2])
         ms = figures["pi4"]["inference"]["ms"]
+        c = counts[precision]
         log.info("%s: encoder %s + actor %s guest instructions per frame (spread %.3f %%); estimated Pi 4 %.2f ms "
-                 "(%.2f-%.2f)", precision, f"{counts['encoder']['median']:,.0f}", f"{counts['actor']['median']:,.0f}",
+                 "(%.2f-%.2f)", precision, f"{c['encoder']['median']:,.0f}", f"{c['actor']['median']:,.0f}",
                  100 * figures["spread"], ms["estimate"], ms["optimistic"], ms["pessimistic"])
     report["link"] = link_figures(cfg, timer.guest, timer.pricer, model.params, model.band, image_shape)
     return report
