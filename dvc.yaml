@@ -112,6 +112,31 @@ stages:
       - ${paths.metrics}/generate_dataset.json:
           cache: false
 
+  media:
+    cmd: python pipeline/media.py
+    deps:
+      - pipeline/media.py
+      - src/edgedrive/__init__.py
+      - src/edgedrive/core
+      - src/edgedrive/evaluate/media.py
+      - src/edgedrive/deploy/dataset.py
+      - src/edgedrive/deploy/bundle.py
+      - src/edgedrive/train/shards.py
+      - src/edgedrive/train/vae.py
+      - src/edgedrive/train/class_weights.py
+      - src/edgedrive/train/model_files.py
+      - src/edgedrive/sim
+      - src/edgedrive/edge
+      - ${paths.vae}
+      - ${paths.onnx}/fp32
+      - ${paths.dataset}
+    params:
+      - env
+      - dataset
+    outs:
+      - ${paths.reports}/media:
+          cache: false
+
   quantize:
     cmd: python pipeline/quantize.py
     deps:

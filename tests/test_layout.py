@@ -128,7 +128,7 @@ def test_the_package_root_holds_only_the_package_and_its_cli() -> None:
 def test_every_stage_is_checked() -> None:
     names = {s.name for s in stage_deps.stages(ROOT)}
     assert {"collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval",
-            "edge_count", "pil", "pil_realtime", "gate", "report", "train_seed", "seeds_table"} <= names
+            "edge_count", "pil", "pil_realtime", "gate", "report", "media", "train_seed", "seeds_table"} <= names
 
 
 def test_every_code_dep_exists() -> None:
