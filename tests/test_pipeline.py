@@ -21,9 +21,9 @@ from edgedrive.core.compose import compose_params
 
 pytestmark = pytest.mark.slow
 STAGES = {
-    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pi4_timing", "edge_count", "pil", "pil_realtime", "gate", "report",
+    "collect", "train_vae", "train_ppo", "export", "generate_dataset", "media", "quantize", "edge_eval", "pi4_timing", "edge_count", "pil", "pil_realtime", "gate", "report",
 }
-DAG_ORDER = ("collect", "train_vae", "train_ppo", "export", "generate_dataset", "quantize", "edge_eval", "pi4_timing", "edge_count",
+DAG_ORDER = ("collect", "train_vae", "train_ppo", "export", "generate_dataset", "media", "quantize", "edge_eval", "pi4_timing", "edge_count",
              "pil", "pil_realtime", "gate", "report")
 SEED_STAGES = {"train_seed", "seeds_table"}  # seeds/dvc.yaml (test_seeds.py) may have run in the same repo
 
@@ -46,6 +46,7 @@ def test_repro_writes_every_declared_output(smoke_repo):
         "data/eval/episodes.json",
         "metrics/export.json",
         "metrics/generate_dataset.json",
+        "reports/media/index.json",
         "metrics/quantize.json",
         "reports/quantize.md",
         "metrics/edge_eval.json",

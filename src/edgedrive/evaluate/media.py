@@ -153,6 +153,7 @@ def compose_frame(camera: np.ndarray, reconstruction: np.ndarray, wide: np.ndarr
     s = layout.strip
     strip = Image.new("RGB", (s.width, s.height), BACKGROUND)
     draw = ImageDraw.Draw(strip)
+    draw.fontmode = "1"  # no anti-aliasing: the text is TEXT on BACKGROUND, two colours
     font = ImageFont.load_default()
     for i, line in enumerate(readout.lines()):
         draw.text((4, 1 + 13 * i), line, fill=TEXT, font=font)
