@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -451,6 +452,7 @@ def media_stage(cfg: Config) -> None:
     torch.set_num_threads(1)
     vae = load_vae(vae_path)
     out_dir = Path(cfg.paths.reports) / "media"
+    started = time.perf_counter()
     with tracking.stage_run("media", cfg):
         import mlflow
 
@@ -500,6 +502,8 @@ def media_stage(cfg: Config) -> None:
             mlflow.log_artifact(str(out_dir / r.file), artifact_path="media")
         mlflow.log_artifact(str(out_dir / "index.json"), artifact_path="media")
         mlflow.log_metrics({"media/files": len(rows), "media/bytes": sum(r.bytes for r in rows)})
+        log.info("%d files, %d bytes, from %d episodes driven again, in %.1f s", len(rows), sum(r.bytes for r in rows),
+                 len(entries), time.perf_counter() - started)
 
 
 def read_media_index(directory: str | Path) -> list[MediaFile]:
