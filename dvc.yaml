@@ -134,8 +134,8 @@ stages:
       - env
       - dataset
     outs:
-      - ${paths.reports}/media:
-          cache: false
+      # in DVC's cache (and the stage's MLflow run), not in git: about 3.4 MB of animations a run
+      - ${paths.reports}/media
 
   quantize:
     cmd: python pipeline/quantize.py
