@@ -39,15 +39,31 @@ def test_unreachable_edge_node_fails_within_the_timeout():
 
 
 def test_lockstep_on_host_runtime_matches_the_host_baseline(smoke_built):
+    """The fp32 bundle through the PIL (edge node, socket, sealed packets) drives exactly the episodes the
+    host drove for the dataset: same seeds, same sampling noise, same model, so every distance is the
+    same number and the ratios are 1. The INT8 run's ratios are its mean over the host baseline's.
+    (Whether INT8 drives like fp32 is not asked of the smoke agent: its episodes end off the road within
+    5-11 s, where an action-mean RMSE of 0.002 moved one from 27.6 m to 40.5 m; the distance_ratio gate
+    asks it of the trained agent on every default run.)"""
+    from edgedrive.deploy.dataset import host_rows as dataset_rows
+
     cfg = _cfg(smoke_built, runtime="host")
+    host_rows = dataset_rows(cfg.paths.dataset)[: cfg.pil.episodes]
+    fp32 = run_pil(dataclasses.replace(cfg, pil=dataclasses.replace(cfg.pil, precision="fp32")))
+    assert [r["distance_m"] for r in fp32["episodes"]] == [r["distance_m"] for r in host_rows]
+    assert [r["outcome"] for r in fp32["episodes"]] == [r["outcome"] for r in host_rows]
+    assert fp32["distance_ratio"] == 1.0 and fp32["reward_ratio"] == 1.0
+
     report = run_pil(cfg)
-    assert report["runtime"] == "host" and not report["emulated"]
+    assert report["precision"] == "int8" and report["runtime"] == "host" and not report["emulated"]
     assert len(report["episodes"]) == cfg.pil.episodes
     lat = report["latency"]
     assert lat["loop_ms_median"] >= lat["edge_compute_ms_median"] > 0
     assert lat["comm_ms_median"] >= 0
-    # the same seeds and the same sampling noise on both sides: the quantized agent drives like fp32
-    assert report["distance_ratio"] == pytest.approx(1.0, abs=0.05)
+    pil_mean = sum(r["distance_m"] for r in report["episodes"]) / len(report["episodes"])
+    host_mean = sum(r["distance_m"] for r in host_rows) / len(host_rows)
+    assert report["host_baseline"]["distance_m"] == pytest.approx(host_mean, rel=1e-12)
+    assert report["distance_ratio"] == pytest.approx(pil_mean / host_mean, rel=1e-12)
 
 
 def test_realtime_mode_counts_deadline_misses(smoke_built):
